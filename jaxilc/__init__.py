@@ -1,0 +1,28 @@
+"""jaxilc: differentiable SQP-based iterative learning control in JAX.
+
+Importing jaxilc turns on ``jax_enable_x64``: the QP solver works in float64.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from jaxilc._policy import ILCState as ILCState  # noqa: E402
+from jaxilc._policy import SQPILC as SQPILC  # noqa: E402
+from jaxilc._policy import StepInfo as StepInfo  # noqa: E402
+from jaxilc._policy import model_jacobian as model_jacobian  # noqa: E402
+from jaxilc._problem import TrackingProblem as TrackingProblem  # noqa: E402
+from jaxilc._qp import QP as QP  # noqa: E402
+from jaxilc._qp import QPSolution as QPSolution  # noqa: E402
+from jaxilc._qp import build_condensed as build_condensed  # noqa: E402
+from jaxilc._qp import build_full as build_full  # noqa: E402
+from jaxilc._qp import ruiz_equilibrate as ruiz_equilibrate  # noqa: E402
+from jaxilc._qp import unscale_solution as unscale_solution  # noqa: E402
+from jaxilc._run import ILCResult as ILCResult  # noqa: E402
+from jaxilc._run import run as run  # noqa: E402
+from jaxilc._schedules import power_decay as power_decay  # noqa: E402
+from jaxilc._solver import QPSolver as QPSolver  # noqa: E402
+from jaxilc._solver import Status as Status  # noqa: E402
+from jaxilc._solver import solve_qp as solve_qp  # noqa: E402
+
+__version__ = "0.1.0"

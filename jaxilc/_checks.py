@@ -1,0 +1,66 @@
+"""Argument checks at the public boundary.
+
+Every check runs in Python before any tracing. Value checks (finite, sign) only run on
+concrete arrays: under ``jax.vmap``/``jax.grad`` a traced weight or step-size parameter
+cannot be inspected, and its shape is still checked.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def is_concrete(x) -> bool:
+    """True when ``x`` holds values we can look at (not a tracer)."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+
+
+def _known(arr) -> bool:
+    """Whether the values of ``arr`` can be read now (concrete, not an abstract tracer)."""
+    try:
+        np.asarray(arr)
+        return True
+    except jax.errors.ConcretizationTypeError:
+        return False
+    except jax.errors.TracerArrayConversionError:
+        return False
+
+
+def as_array(
+    x, name: str, *, ndim: int | tuple[int, ...] | None = None, allow_inf: bool = False
+) -> jax.Array:
+    """``x`` as a float64 array; ``ValueError`` naming ``name`` if malformed or not finite.
+
+    ``allow_inf`` admits ``±inf`` (an absent bound) but never NaN.
+    """
+    concrete = is_concrete(x)
+    try:
+        arr = np.asarray(x, dtype=np.float64) if concrete else jnp.asarray(x, dtype=jnp.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a numeric array, got {type(x).__name__}") from err
+    if ndim is not None:
+        allowed = (ndim,) if isinstance(ndim, int) else ndim
+        if arr.ndim not in allowed:
+            raise ValueError(f"{name} must have ndim in {allowed}, got shape {arr.shape}")
+    if concrete:
+        bad = np.isnan(arr) if allow_inf else ~np.isfinite(arr)
+        if bool(np.any(bad)):
+            raise ValueError(f"{name} contains NaN" + ("" if allow_inf else " or inf"))
+    return jnp.asarray(arr)
+
+
+def check_nonnegative(arr, name: str) -> None:
+    if _known(arr) and bool(np.any(np.asarray(arr) < 0)):
+        raise ValueError(f"{name} must be non-negative, got {np.asarray(arr)}")
+
+
+def check_positive(arr, name: str) -> None:
+    if _known(arr) and bool(np.any(np.asarray(arr) <= 0)):
+        raise ValueError(f"{name} must be positive, got {np.asarray(arr)}")
+
+
+def check_shape(shape: tuple[int, ...], expected: tuple[int, ...], name: str, what: str) -> None:
+    if tuple(shape) != tuple(expected):
+        raise ValueError(f"{name} has shape {tuple(shape)} but {what} needs {tuple(expected)}")

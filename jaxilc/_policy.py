@@ -1,0 +1,246 @@
+r"""The SQP-ILC policy (Algorithm 1 of the paper): configuration apart from state.
+
+Each trial ``k`` takes the measurement :math:`y_k = f(u_k) + w_k`, builds the QP (qp-2)
+
+.. math::
+
+    \min_{\Delta u, \Delta p}\ \tfrac12 \Delta u^\top R\, \Delta u + \tfrac12 \Delta p^\top Q\, \Delta p
+        + \nabla_u J^\top \Delta u + \nabla_p J^\top \Delta p
+    \quad\text{s.t.}\quad \Delta p = F(u_k)\Delta u + (y_k - p_k),\;
+    u_k + \Delta u \in \mathcal U,\; p_k + \Delta p \in \mathcal Y
+
+with :math:`F = \nabla f_{model}(u_k)` from JAX, :math:`Q = 2 I\otimes Q_a`,
+:math:`R = \nabla^2_u J - \nabla^2_u(\lambda_k^\top f_{model})(u_k)` (the curvature term only
+with ``hessian="exact"``, projected onto the PSD cone by eigenvalue clipping), and updates
+:math:`z_{k+1} = z_k + \eta_k \Delta z^*`, :math:`(\lambda, \sigma) \leftarrow` the QP's
+multipliers, :math:`\eta_k` = ``step_size(k)`` for ``k = 1, 2, …``.
+
+Failure policy: if the measurement has NaN/inf or the QP does not solve (infeasible,
+iteration limit, solver error), the step is rejected and the state is returned unchanged
+(``k`` too), with the reason in ``StepInfo.status``. The next trial then repeats the same
+input, so a transient failure costs one experiment and never a bad step.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxilc._checks import as_array, check_nonnegative, check_shape
+from jaxilc._problem import TrackingProblem
+from jaxilc._qp import (
+    QPSolution,
+    Step,
+    build_condensed,
+    build_full,
+    ruiz_equilibrate,
+    scale_solution,
+    step_from_condensed,
+    step_from_full,
+    unscale_solution,
+)
+from jaxilc._schedules import as_schedule, power_decay
+from jaxilc._solver import Status, as_solver, solve_qp
+
+Plant = Callable[[jax.Array], jax.Array]
+
+
+class ILCState(NamedTuple):
+    """Policy state: ``u`` ``(N, m_u)``, ``p`` ``(N, m)``, multipliers, steps taken ``k``."""
+
+    u: jax.Array
+    p: jax.Array
+    lam: jax.Array
+    sigma: jax.Array
+    k: jax.Array
+
+
+class StepInfo(NamedTuple):
+    """What one step did: the QP step, its norm ``||Δz*||``, ``η``, status, solver iterations."""
+
+    du: jax.Array
+    dp: jax.Array
+    step_norm: jax.Array
+    eta: jax.Array
+    status: jax.Array
+    qp_iterations: jax.Array
+
+
+def model_jacobian(model: Plant, u: jax.Array, mode: str = "fwd") -> jax.Array:
+    """:math:`F = \\partial\\, \\mathrm{vec}\\, f(u) / \\partial\\, \\mathrm{vec}\\, u`, shape ``(N·m, N·m_u)``."""
+    jac = {"fwd": jax.jacfwd, "rev": jax.jacrev}[mode](model)(u)
+    n_out = jac.size // u.size
+    return jac.reshape(n_out, u.size)
+
+
+def psd_clip(M: jax.Array) -> jax.Array:
+    """Nearest PSD matrix in Frobenius norm: eigenvalues below zero set to zero."""
+    M = 0.5 * (M + M.T)
+    w, V = jnp.linalg.eigh(M)
+    return (V * jnp.maximum(w, 0.0)) @ V.T
+
+
+class SQPILC:
+    r"""SQP-based ILC policy. Holds configuration only; the state is an :class:`ILCState`.
+
+    Args:
+        problem: the :class:`TrackingProblem`.
+        model: pure JAX function ``u (N, m_u) -> y (N, m)`` supplying derivatives.
+        step_size: a schedule ``k -> η_k`` (``k = 1, 2, …``) or a constant float.
+        hessian: ``"zero"`` (the paper's models) or ``"exact"``
+            (:math:`\nabla^2_u(\lambda^\top f_{model})` through JAX, PSD-projected).
+        formulation: ``"condensed"`` (default; Δp eliminated, faster) or ``"full"``
+            (the paper's variables ``(Δu, Δp)``).
+        solver: a :class:`QPSolver` or a backend name (``"proxsuite"``, ``"proxqp"``, …).
+        tol: :func:`jaxilc.run` freezes a run once ``||Δz*|| < tol`` (0: never).
+        jacobian: ``"fwd"`` (``jax.jacfwd``), ``"rev"`` (``jax.jacrev``) or a function
+            ``u -> F`` (e.g. a constant matrix for a linear model).
+
+    One experiment at a time::
+
+        policy = SQPILC(problem, model)
+        y0 = experiment(u0)
+        state = policy.init(u0, y0)
+        y = y0
+        for _ in range(10):
+            state, info = policy.step(state, y)
+            y = experiment(policy.input(state))
+    """
+
+    def __init__(
+        self,
+        problem: TrackingProblem,
+        model: Plant,
+        *,
+        step_size=None,
+        hessian: str = "zero",
+        formulation: str = "condensed",
+        solver="proxsuite",
+        tol: float = 0.0,
+        jacobian="fwd",
+    ):
+        if not isinstance(problem, TrackingProblem):
+            raise ValueError(f"problem must be a TrackingProblem, got {type(problem).__name__}")
+        if not callable(model):
+            raise ValueError("model must be a function u (N, m_u) -> y (N, m)")
+        if hessian not in ("zero", "exact"):
+            raise ValueError(f"hessian must be 'zero' or 'exact', got {hessian!r}")
+        if formulation not in ("condensed", "full"):
+            raise ValueError(f"formulation must be 'condensed' or 'full', got {formulation!r}")
+        if not (callable(jacobian) or jacobian in ("fwd", "rev")):
+            raise ValueError(f"jacobian must be 'fwd', 'rev' or a function, got {jacobian!r}")
+        tol = as_array(tol, "tol", ndim=0)
+        check_nonnegative(tol, "tol")
+        self.problem = problem
+        self.model = model
+        self.step_size = as_schedule(power_decay(1.0, 0.5) if step_size is None else step_size)
+        self.hessian = hessian
+        self.formulation = formulation
+        self.solver = as_solver(solver)
+        self.tol = tol
+        self.jacobian = jacobian
+        self._step_jit = jax.jit(self._step)
+
+    # -- checks ----------------------------------------------------------------------------
+    def check_input(self, u, name: str = "u0") -> jax.Array:
+        """``u`` as float64 after checking its shape against the problem and the model."""
+        u = as_array(u, name, ndim=2)
+        N, m = self.problem.n_samples, self.problem.n_outputs
+        if u.shape[0] != N:
+            raise ValueError(f"{name} has {u.shape[0]} samples but target has {N}")
+        m_u = self.problem.n_inputs
+        if m_u is not None and u.shape[1] != m_u:
+            raise ValueError(f"{name} has {u.shape[1]} axes but Ra/limits are given for {m_u}")
+        out = jax.eval_shape(self.model, u)
+        check_shape(out.shape, (N, m), "model output", "the target")
+        return u
+
+    def _n_rows(self, m_u: int) -> int:
+        N = self.problem.n_samples
+        rows = sum((N - order) * m_u for order, _ in self.problem.limits())
+        return rows + (0 if self.problem.workspace is None else N * self.problem.n_outputs)
+
+    # -- policy ----------------------------------------------------------------------------
+    def init(self, u0, y0) -> ILCState:
+        """State before the first step: ``u = u0``, ``p = y0`` (the first measurement)."""
+        u0 = self.check_input(u0)
+        y0 = as_array(y0, "y0", ndim=2)
+        check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
+        return ILCState(
+            u=u0,
+            p=y0,
+            lam=jnp.zeros(y0.size),
+            sigma=jnp.zeros(self._n_rows(u0.shape[1])),
+            k=jnp.zeros((), jnp.int32),
+        )
+
+    def input(self, state: ILCState) -> jax.Array:
+        """The input to apply in the next experiment."""
+        return state.u
+
+    def step(self, state: ILCState, y) -> tuple[ILCState, StepInfo]:
+        """One SQP-ILC update from measurement ``y`` of ``input(state)`` (jitted)."""
+        y = jnp.asarray(y, jnp.float64)
+        check_shape(y.shape, state.p.shape, "y", "the target")
+        return self._step_jit(state, y)
+
+    def _hessian_u(self, u: jax.Array, lam: jax.Array) -> jax.Array:
+        R, _ = self.problem.cost_hessian(u.shape[1])
+        if self.hessian == "zero":
+            return R
+        shape = u.shape
+
+        def weighted(uf):
+            return jnp.vdot(lam, self.model(uf.reshape(shape)).ravel())
+
+        return psd_clip(R - jax.hessian(weighted)(u.ravel()))
+
+    def _warm(self, state: ILCState, n_u: int) -> QPSolution:
+        n_lim = self._n_rows(state.u.shape[1]) - (0 if self.problem.workspace is None else state.p.size)
+        if self.formulation == "condensed":
+            return QPSolution(jnp.zeros(n_u), jnp.zeros(0), state.sigma, jnp.zeros(n_u))
+        z_box = jnp.zeros(n_u + state.p.size)
+        if self.problem.workspace is not None:
+            z_box = z_box.at[n_u:].set(state.sigma[n_lim:])
+        return QPSolution(jnp.zeros(n_u + state.p.size), state.lam, state.sigma[:n_lim], z_box)
+
+    def solve_subproblem(self, state: ILCState, y: jax.Array) -> tuple[Step, jax.Array, jax.Array]:
+        """The QP step ``(Δu, Δp, λ*, σ*)`` at ``state`` for measurement ``y``, with status, iterations."""
+        u, p = state.u, state.p
+        F = self.jacobian(u) if callable(self.jacobian) else model_jacobian(self.model, u, self.jacobian)
+        R = self._hessian_u(u, state.lam)
+        build = build_condensed if self.formulation == "condensed" else build_full
+        qp = build(self.problem, u, p, y, F, R)
+        warm = self._warm(state, u.size)
+        if self.solver.scaling:
+            qp_s, scaling = ruiz_equilibrate(qp)
+            sol, status, iters = solve_qp(qp_s, self.solver, scale_solution(warm, scaling))
+            sol = unscale_solution(sol, scaling)
+        else:
+            sol, status, iters = solve_qp(qp, self.solver, warm)
+        if self.formulation == "condensed":
+            step = step_from_condensed(self.problem, sol, u, p, y, F)
+        else:
+            step = step_from_full(self.problem, sol, u.size)
+        return step, status, iters
+
+    def _step(self, state: ILCState, y: jax.Array) -> tuple[ILCState, StepInfo]:
+        measured = jnp.all(jnp.isfinite(y))
+        y = jnp.where(measured, y, state.p)
+        step, status, iters = self.solve_subproblem(state, y)
+        status = jnp.where(measured, status, jnp.int32(Status.BAD_MEASUREMENT))
+        ok = status == Status.SOLVED
+        keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731  (a failed step never enters)
+        du, dp = keep(step.du, 0.0), keep(step.dp, 0.0)
+        eta = jnp.asarray(self.step_size(state.k + 1), jnp.float64)
+        state = ILCState(
+            u=state.u + eta * du,
+            p=state.p + eta * dp,
+            lam=keep(step.lam, state.lam),
+            sigma=keep(step.sigma, state.sigma),
+            k=state.k + ok.astype(state.k.dtype),
+        )
+        norm = jnp.sqrt(jnp.sum(du**2) + jnp.sum(dp**2))
+        return state, StepInfo(du, dp, norm, eta, status, iters)

@@ -1,0 +1,244 @@
+r"""The SQP-ILC subproblem (qp-2) as fixed-shape arrays, in full and condensed form.
+
+Standard form (ProxSuite's, two-sided rows and a box):
+
+.. math::
+
+    \min_x \tfrac12 x^\top P x + q^\top x \quad\text{s.t.}\quad
+    A x = b,\quad l \le C x \le u,\quad lb \le x \le ub
+
+with Lagrangian :math:`\tfrac12 x^\top P x + q^\top x + y^\top(Ax-b) + z^\top Cx + z_{box}^\top x`
+(``z > 0`` where an upper bound is active). Absent constraints are zero-row arrays or
+infinite bounds, never ``None``, so problems jit and vmap.
+
+Full form (the paper's): :math:`x = (\Delta u, \Delta p)`, :math:`P = \mathrm{diag}(R, Q)`,
+:math:`A = [-F,\ I]`, :math:`b = y_k - p_k`, input-limit rows on :math:`\Delta u`, the
+workspace as a box on :math:`\Delta p`. The equality multiplier is the paper's
+:math:`\lambda` of :math:`\mathcal L = J + \lambda^\top (p - f(u))`.
+
+Condensed form: :math:`\Delta p = F\Delta u + r`, :math:`r = y_k - p_k` eliminated, so
+:math:`P = R + F^\top Q F`, :math:`q = \nabla_u J + F^\top(Q r + \nabla_p J)` and the
+workspace becomes rows :math:`F` with bounds :math:`\mathcal W - y_k`. Both forms give the
+same :math:`(\Delta u, \Delta p, \lambda, \sigma)`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jaxilc._problem import TrackingProblem
+
+
+class QP(NamedTuple):
+    """``min ½xᵀPx + qᵀx  s.t.  Ax = b, l ≤ Cx ≤ u, lb ≤ x ≤ ub``."""
+
+    P: jax.Array
+    q: jax.Array
+    A: jax.Array
+    b: jax.Array
+    C: jax.Array
+    l: jax.Array
+    u: jax.Array
+    lb: jax.Array
+    ub: jax.Array
+
+
+class QPSolution(NamedTuple):
+    """Primal ``x`` and multipliers of ``Ax = b`` (``y``), rows (``z``) and box (``z_box``)."""
+
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+    z_box: jax.Array
+
+    @classmethod
+    def zeros_like(cls, qp: QP) -> QPSolution:
+        return cls(jnp.zeros_like(qp.q), jnp.zeros_like(qp.b), jnp.zeros_like(qp.l), jnp.zeros_like(qp.q))
+
+
+class Step(NamedTuple):
+    r"""A QP solution in the policy's terms: :math:`\Delta u, \Delta p` ``(N, ·)`` and multipliers.
+
+    ``lam`` ``(N·m,)`` belongs to :math:`\Delta p = F\Delta u + y - p`; ``sigma`` stacks the
+    input-limit rows (v, a, j in order, each ``(N-n)·m_u``) and then the workspace rows
+    ``(N·m,)`` if a workspace is set.
+    """
+
+    du: jax.Array
+    dp: jax.Array
+    lam: jax.Array
+    sigma: jax.Array
+
+
+def _limit_rows(problem: TrackingProblem, u: jax.Array):
+    """Input-limit rows ``G Δu`` with bounds ``±lim - G u``; zero rows when no limit is set."""
+    N, m_u = u.shape
+    blocks, lows, highs = [], [], []
+    for order, lim in problem.limits():
+        G = jnp.asarray(problem.difference_operator(order, m_u))
+        bound = jnp.broadcast_to(lim, (N - order, m_u)).ravel()
+        d = G @ u.ravel()
+        blocks.append(G)
+        lows.append(-bound - d)
+        highs.append(bound - d)
+    if not blocks:
+        empty = jnp.zeros((0,))
+        return jnp.zeros((0, N * m_u)), empty, empty
+    return jnp.concatenate(blocks), jnp.concatenate(lows), jnp.concatenate(highs)
+
+
+def _workspace_bounds(problem: TrackingProblem, ref: jax.Array):
+    """Workspace ``W - ref`` on flat outputs; ``None`` when no workspace is set."""
+    if problem.workspace is None:
+        return None
+    lower, upper = problem.workspace
+    N = problem.n_samples
+    return (jnp.tile(lower, N) - ref.ravel(), jnp.tile(upper, N) - ref.ravel())
+
+
+def build_full(problem, u, p, y, F, R) -> QP:
+    """The paper's QP (qp-2) over ``x = (Δu, Δp)``; ``F`` ``(N·m, N·m_u)``, ``R`` the u-Hessian."""
+    g_u, g_p = problem.cost_gradient(u, p)
+    _, Q = problem.cost_hessian(u.shape[1])
+    n_u, n_p = F.shape[1], F.shape[0]
+    P = jnp.block([[R, jnp.zeros((n_u, n_p))], [jnp.zeros((n_p, n_u)), Q]])
+    G, lo, hi = _limit_rows(problem, u)
+    C = jnp.concatenate([G, jnp.zeros((G.shape[0], n_p))], axis=1)
+    inf_u = jnp.full((n_u,), jnp.inf)
+    ws = _workspace_bounds(problem, p)
+    box_p = ws if ws is not None else (jnp.full((n_p,), -jnp.inf), jnp.full((n_p,), jnp.inf))
+    return QP(
+        P=P,
+        q=jnp.concatenate([g_u.ravel(), g_p.ravel()]),
+        A=jnp.concatenate([-F, jnp.eye(n_p)], axis=1),
+        b=(y - p).ravel(),
+        C=C,
+        l=lo,
+        u=hi,
+        lb=jnp.concatenate([-inf_u, box_p[0]]),
+        ub=jnp.concatenate([inf_u, box_p[1]]),
+    )
+
+
+def build_condensed(problem, u, p, y, F, R) -> QP:
+    """The QP over ``Δu`` alone, ``Δp = FΔu + (y - p)`` substituted."""
+    g_u, g_p = problem.cost_gradient(u, p)
+    r = (y - p).ravel()
+    QF = _apply_output_weight(problem, F)
+    P = R + F.T @ QF
+    q = g_u.ravel() + F.T @ g_p.ravel() + QF.T @ r
+    G, lo, hi = _limit_rows(problem, u)
+    ws = _workspace_bounds(problem, y)
+    if ws is not None:
+        G, lo, hi = (jnp.concatenate(t) for t in ((G, F), (lo, ws[0]), (hi, ws[1])))
+    n_u = F.shape[1]
+    return QP(
+        P=P,
+        q=q,
+        A=jnp.zeros((0, n_u)),
+        b=jnp.zeros((0,)),
+        C=G,
+        l=lo,
+        u=hi,
+        lb=jnp.full((n_u,), -jnp.inf),
+        ub=jnp.full((n_u,), jnp.inf),
+    )
+
+
+def _apply_output_weight(problem, M):
+    """``(2 I_N ⊗ Q_a) M`` without forming the block-diagonal matrix."""
+    N, m = problem.n_samples, problem.n_outputs
+    return (2.0 * jnp.einsum("ab,ibk->iak", problem.Qa, M.reshape(N, m, -1))).reshape(N * m, -1)
+
+
+def step_from_full(problem, sol: QPSolution, n_u: int) -> Step:
+    N = problem.n_samples
+    du, dp = sol.x[:n_u], sol.x[n_u:]
+    sigma = sol.z if problem.workspace is None else jnp.concatenate([sol.z, sol.z_box[n_u:]])
+    return Step(du.reshape(N, -1), dp.reshape(N, -1), sol.y, sigma)
+
+
+def step_from_condensed(problem, sol: QPSolution, u, p, y, F) -> Step:
+    r"""Recover :math:`\Delta p = F\Delta u + r` and :math:`\lambda = -(Q\Delta p + \nabla_p J + \sigma_W)`."""
+    N = problem.n_samples
+    dp = F @ sol.x + (y - p).ravel()
+    _, g_p = problem.cost_gradient(u, p)
+    n_ws = 0 if problem.workspace is None else N * problem.n_outputs
+    sigma_ws = sol.z[sol.z.shape[0] - n_ws :]
+    lam = -(_apply_output_weight(problem, dp[:, None])[:, 0] + g_p.ravel())
+    if n_ws:
+        lam = lam - sigma_ws
+    return Step(sol.x.reshape(N, -1), dp.reshape(N, -1), lam, sol.z)
+
+
+# -- scaling -------------------------------------------------------------------------------
+
+
+class Scaling(NamedTuple):
+    r"""``x = d ⊙ x̃``; rows of ``A`` times ``e``, rows of ``C`` times ``f``; cost times ``c``."""
+
+    d: jax.Array
+    e: jax.Array
+    f: jax.Array
+    c: jax.Array
+
+
+def _inv_sqrt(norm):
+    return jnp.where(norm > 0, 1.0 / jnp.sqrt(jnp.where(norm > 0, norm, 1.0)), 1.0)
+
+
+def _colmax(M):
+    return jnp.max(jnp.abs(M), axis=0, initial=0.0)
+
+
+def _rowmax(M):
+    return jnp.max(jnp.abs(M), axis=1, initial=0.0)
+
+
+def ruiz_equilibrate(qp: QP, iterations: int = 10) -> tuple[QP, Scaling]:
+    r"""Ruiz equilibration of the KKT matrix, then cost scaling (as OSQP does).
+
+    Repeatedly divides each variable and each constraint row by the square root of the
+    infinity norm of its column/row of :math:`\begin{bmatrix}P & A^\top & C^\top\\ A\\ C\end{bmatrix}`,
+    so weights spanning 1e-2…1e6 and difference rows carrying :math:`1/dt^3` reach the solver
+    as entries of order one. The solution of the scaled problem maps back exactly
+    (:func:`unscale_solution`); only the solver's path changes.
+    """
+
+    def sweep(_, s):
+        d, e, f = s
+        Ps = d[:, None] * qp.P * d[None, :]
+        As = e[:, None] * qp.A * d[None, :]
+        Cs = f[:, None] * qp.C * d[None, :]
+        col = jnp.maximum(jnp.maximum(_colmax(Ps), _colmax(As)), _colmax(Cs))
+        return d * _inv_sqrt(col), e * _inv_sqrt(_rowmax(As)), f * _inv_sqrt(_rowmax(Cs))
+
+    ones = lambda a: jnp.ones(a.shape[0], qp.q.dtype)  # noqa: E731
+    d, e, f = jax.lax.fori_loop(0, iterations, sweep, (ones(qp.q), ones(qp.b), ones(qp.l)))
+    Ps = d[:, None] * qp.P * d[None, :]
+    qs = d * qp.q
+    scale = jnp.maximum(jnp.mean(_colmax(Ps)), jnp.max(jnp.abs(qs), initial=0.0))
+    c = jnp.clip(1.0 / jnp.where(scale > 0, scale, 1.0), 1e-8, 1e8)
+    scaled = QP(
+        P=c * Ps,
+        q=c * qs,
+        A=e[:, None] * qp.A * d[None, :],
+        b=e * qp.b,
+        C=f[:, None] * qp.C * d[None, :],
+        l=f * qp.l,
+        u=f * qp.u,
+        lb=qp.lb / d,
+        ub=qp.ub / d,
+    )
+    return scaled, Scaling(d, e, f, c)
+
+
+def unscale_solution(sol: QPSolution, s: Scaling) -> QPSolution:
+    return QPSolution(s.d * sol.x, s.e * sol.y / s.c, s.f * sol.z / s.c, sol.z_box / (s.c * s.d))
+
+
+def scale_solution(sol: QPSolution, s: Scaling) -> QPSolution:
+    return QPSolution(sol.x / s.d, s.c * sol.y / s.e, s.c * sol.z / s.f, s.c * s.d * sol.z_box)

@@ -1,0 +1,111 @@
+r"""The whole ILC loop as one ``lax.scan``: experiments, noise, done-mask.
+
+Trial ``k = 0 … K``: :math:`y_k = f(u_k) + w_k`, :math:`w_k \sim \mathcal N(0, \sigma_w^2)` per
+sample and axis; trials ``0 … K-1`` each feed one policy step, so ``K`` iterations cost
+``K + 1`` experiments and return ``K + 1`` inputs. ``jax.jit``, ``jax.vmap`` and ``jax.grad``
+compose with :func:`run`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxilc._checks import as_array, check_nonnegative, is_concrete
+from jaxilc._policy import SQPILC, Plant
+from jaxilc._solver import Status
+
+
+class ILCResult(NamedTuple):
+    """Trajectories of a run; leading axis is the trial.
+
+    ``u``, ``y`` (measured), ``p``: ``(K+1, N, ·)`` with ``u[0] = u0``, ``p[0] = y[0]``;
+    ``rms``: ``(K+1,)`` of the noise-free ``plant(u[k])``; ``step_norm`` ``||Δz*||``,
+    ``eta``, ``status`` (:class:`Status`) and ``qp_iterations``: ``(K,)`` per iteration.
+    Iterations after convergence (``status == CONVERGED``) report ``step_norm = eta = 0``.
+    """
+
+    u: jax.Array
+    y: jax.Array
+    p: jax.Array
+    rms: jax.Array
+    step_norm: jax.Array
+    eta: jax.Array
+    status: jax.Array
+    qp_iterations: jax.Array
+
+
+def run(
+    policy: SQPILC,
+    plant: Plant,
+    u0,
+    iterations: int,
+    *,
+    key: jax.Array | None = None,
+    noise_std=0.0,
+) -> ILCResult:
+    """Run ``iterations`` SQP-ILC iterations of ``policy`` against ``plant``.
+
+    Args:
+        policy: the :class:`SQPILC` policy (its model supplies derivatives).
+        plant: the "real" system, a pure JAX function ``u (N, m_u) -> y (N, m)``.
+        u0: initial input ``(N, m_u)``.
+        iterations: number of policy steps ``K`` (a Python int; shapes depend on it).
+        key: PRNG key for the measurement noise; required when ``noise_std`` may be > 0.
+        noise_std: standard deviation of the additive white measurement noise.
+    """
+    if not isinstance(policy, SQPILC):
+        raise ValueError(f"policy must be an SQPILC, got {type(policy).__name__}")
+    if not callable(plant):
+        raise ValueError("plant must be a function u (N, m_u) -> y (N, m)")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise ValueError(f"iterations must be a positive int, got {iterations!r}")
+    u0 = policy.check_input(u0)
+    out = jax.eval_shape(plant, u0)
+    if out.shape != policy.problem.target.shape:
+        raise ValueError(
+            f"plant output has shape {out.shape} but the target has {policy.problem.target.shape}"
+        )
+    noisy = not (is_concrete(noise_std) and np.all(np.asarray(noise_std) == 0.0))
+    noise_std = as_array(noise_std, "noise_std", ndim=0)
+    check_nonnegative(noise_std, "noise_std")
+    if key is None:
+        if noisy:
+            raise ValueError("key is required when noise_std is not zero")
+        key = jax.random.key(0)
+    keys = jax.random.split(key, iterations + 1)
+    problem = policy.problem
+
+    def experiment(u, k):
+        f = plant(u)
+        w = noise_std * jax.random.normal(k, f.shape, f.dtype) if noisy else jnp.zeros_like(f)
+        return f + w, problem.rms(f)
+
+    def iteration(carry, k):
+        state, y, done = carry
+
+        def take_step(state):
+            return policy._step(state, y)
+
+        def frozen(state):
+            z = jnp.zeros((), jnp.float64)
+            info = jax.eval_shape(take_step, state)
+            info = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), info[1])
+            return state, info._replace(status=jnp.int32(Status.CONVERGED), step_norm=z, eta=z)
+
+        state, info = jax.lax.cond(done, frozen, take_step, state)
+        done = done | ((info.status == Status.SOLVED) & (info.step_norm < policy.tol))
+        y_next, rms = experiment(state.u, k)
+        outputs = (state.u, y_next, state.p, rms, info.step_norm, info.eta, info.status, info.qp_iterations)
+        return (state, y_next, done), outputs
+
+    y0, rms0 = experiment(u0, keys[0])
+    state0 = policy.init(u0, y0)
+    _, (u, y, p, rms, norm, eta, status, iters) = jax.lax.scan(
+        iteration, (state0, y0, jnp.zeros((), bool)), keys[1:]
+    )
+    cat = lambda first, rest: jnp.concatenate([first[None], rest])  # noqa: E731
+    return ILCResult(cat(u0, u), cat(y0, y), cat(y0, p), cat(rms0, rms), norm, eta, status, iters)
