@@ -232,7 +232,7 @@ class TrackingProblem:
             worst.append(jnp.max(jnp.abs(self.difference(u, order)) - lim))
         if p is not None and self.workspace is not None:
             lower, upper = self.workspace
-            worst.append(jnp.max(jnp.maximum(lower - p, p - upper)))
+            worst.append(jnp.max(jnp.maximum(lower[None] - p, p - upper[None])))
         return jnp.max(jnp.stack(worst))
 
 

@@ -1,0 +1,55 @@
+"""Shared fixtures: strict JAX settings, a small linear plant and a small nonlinear one."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxilc
+from jaxilc.demo import servo_plant
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+DT = 0.01
+N = 24
+
+
+def circle(n=N, radius=0.01):
+    t = np.arange(n) / n
+    return jnp.asarray(radius * np.stack([np.sin(2 * np.pi * t), np.cos(2 * np.pi * t) - 1], 1))
+
+
+def lifted_matrix(n=N, m=2, tau=2.0, cross=0.05, seed=0):
+    """A causal lifted linear map (block lower-triangular) with a little cross-coupling."""
+    rng = np.random.default_rng(seed)
+    lags = np.subtract.outer(np.arange(n), np.arange(n))
+    h = np.where(lags >= 0, np.exp(-np.maximum(lags, 0) / tau), 0.0)
+    h /= h.sum(1, keepdims=True)
+    mix = np.eye(m) + cross * rng.standard_normal((m, m))
+    return np.kron(h, mix)
+
+
+@pytest.fixture
+def linear_system():
+    """``f(u) = G u + c`` on a circle target, with limits that bind."""
+    G = lifted_matrix()
+    c = 1e-4 * np.ones(N * 2)
+
+    def plant(u):
+        return (jnp.asarray(G) @ u.ravel() + jnp.asarray(c)).reshape(u.shape)
+
+    target = circle()
+    problem = jaxilc.TrackingProblem(
+        target, DT, Qa=1e6, Ra=1e-2, v_max=0.2, a_max=2.0, j_max=100.0, workspace=(-0.03, 0.03)
+    )
+    return problem, plant, G, c
+
+
+@pytest.fixture
+def nonlinear_system():
+    target = circle(radius=0.002)
+    problem = jaxilc.TrackingProblem(target, DT, Qa=1e6, Ra=1e-2, a_max=5.0, j_max=1000.0)
+    plant = servo_plant(DT, omega_n=2 * np.pi * 8.0, friction=0.3, v_s=0.01)
+    model = servo_plant(DT, omega_n=2 * np.pi * 8.0, friction=0.2, v_s=0.01, coupling=0.0)
+    return problem, plant, model
