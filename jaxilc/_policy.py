@@ -79,7 +79,7 @@ def psd_clip(M: jax.Array) -> jax.Array:
     """Nearest PSD matrix in Frobenius norm: eigenvalues below zero set to zero."""
     M = 0.5 * (M + M.T)
     w, V = jnp.linalg.eigh(M)
-    return (V * jnp.maximum(w, 0.0)) @ V.T
+    return (V * jnp.maximum(w, 0.0)[None, :]) @ V.T
 
 
 class SQPILC:

@@ -52,7 +52,9 @@ class QPSolver:
             backend name (``"proxqp"``, ``"clarabel"``, ``"osqp"``, ...) for comparison.
         eps_abs, eps_rel: stopping tolerances (on the scaled problem, see ``scaling``).
         max_iter: iteration limit; reaching it is reported as ``Status.MAX_ITER``.
-        warm_start: start ProxSuite from the previous iteration's multipliers.
+        warm_start: start ProxSuite from the previous iteration's multipliers (single
+            QPs without a box). Off by default: on the tests' problems it saved ~25% of
+            the iterations but left errors of 1e-9 m in u where a cold start gives 1e-13.
         scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`).
         num_threads: threads for a batched ProxSuite solve (default: all cores).
         options: extra keyword arguments for a qpsolvers backend.
@@ -62,7 +64,7 @@ class QPSolver:
     eps_abs: float = 1e-9
     eps_rel: float = 0.0
     max_iter: int = 10_000
-    warm_start: bool = True
+    warm_start: bool = False
     scaling: bool = True
     num_threads: int | None = None
     options: tuple[tuple[str, Any], ...] = ()

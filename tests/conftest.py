@@ -49,7 +49,7 @@ def linear_system():
 @pytest.fixture
 def nonlinear_system():
     target = circle(radius=0.002)
-    problem = jaxilc.TrackingProblem(target, DT, Qa=1e6, Ra=1e-2, a_max=5.0, j_max=1000.0)
+    problem = jaxilc.TrackingProblem(target, DT, Qa=1e6, Ra=1e-2, a_max=1.0, j_max=40.0)
     plant = servo_plant(DT, omega_n=2 * np.pi * 8.0, friction=0.3, v_s=0.01)
     model = servo_plant(DT, omega_n=2 * np.pi * 8.0, friction=0.2, v_s=0.01, coupling=0.0)
     return problem, plant, model

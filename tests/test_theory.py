@@ -1,0 +1,75 @@
+"""The exact properties of SQP-ILC on a linear plant with an exact model (DESIGN.md §1)."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import qpsolvers
+
+import jaxilc
+from conftest import DT
+
+
+def reference_optimum(problem, G, c):
+    """The constrained optimum of the original problem, built here independently and solved
+    with Clarabel: min ||Gu + c - Ξ||²_Qa + ||∂²u||²_Ra under the limits and the workspace."""
+    N = problem.n_samples
+    xi = np.asarray(problem.target).ravel()
+    Q = np.kron(np.eye(N), np.asarray(problem.Qa))
+    D = lambda n: np.kron(np.diff(np.eye(N), n, axis=0) / DT**n, np.eye(2))  # noqa: E731
+    Ra = np.kron(np.eye(N - 2), float(problem.Ra) * np.eye(2))
+    P = 2 * (G.T @ Q @ G + D(2).T @ Ra @ D(2))
+    q = 2 * G.T @ Q @ (c - xi)
+    rows, h = [], []
+    for n, lim in ((1, problem.v_max), (2, problem.a_max), (3, problem.j_max)):
+        rows += [D(n), -D(n)]
+        h += [np.full((N - n) * 2, float(lim))] * 2
+    lo, hi = (float(b[0]) for b in problem.workspace)
+    rows += [G, -G]
+    h += [hi - c, c - lo]
+    u = qpsolvers.solve_qp(P, q, np.vstack(rows), np.concatenate(h), solver="clarabel",
+                           tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    active = np.vstack(rows) @ u - np.concatenate(h) > -1e-9 * np.abs(np.concatenate(h))
+    return u.reshape(N, 2), int(active.sum())
+
+
+@pytest.mark.parametrize("formulation", ["condensed", "full"])
+def test_one_step_lands_on_the_constrained_optimum(linear_system, formulation):
+    problem, plant, G, c = linear_system
+    u_star, n_active = reference_optimum(problem, G, c)
+    assert n_active > 0, "the test needs active constraints"
+    policy = jaxilc.SQPILC(problem, plant, step_size=1.0, formulation=formulation)
+    result = jaxilc.run(policy, plant, problem.target, 1)
+    assert int(result.status[0]) == jaxilc.Status.SOLVED
+    scale = np.abs(u_star).max()
+    np.testing.assert_allclose(result.u[1], u_star, atol=1e-7 * scale)
+
+
+def test_error_contracts_by_one_minus_eta(linear_system):
+    problem, plant, G, c = linear_system
+    u_star, _ = reference_optimum(problem, G, c)
+    schedule = jaxilc.power_decay(0.8, 0.5)
+    policy = jaxilc.SQPILC(problem, plant, step_size=schedule)
+    K = 6
+    result = jaxilc.run(policy, plant, problem.target, K)
+    err = np.asarray(result.u) - u_star
+    for k in range(K):
+        eta = float(schedule(k + 1))
+        np.testing.assert_allclose(result.eta[k], eta)
+        np.testing.assert_allclose(err[k + 1], (1 - eta) * err[k], atol=1e-7 * np.abs(u_star).max())
+
+
+def test_iterates_stay_feasible_from_a_feasible_start(nonlinear_system):
+    problem, plant, model = nonlinear_system
+    u0 = jnp.zeros_like(problem.target)  # at rest: inside every limit
+    assert float(problem.constraint_violation(u0)) <= 0
+    policy = jaxilc.SQPILC(problem, model, step_size=jaxilc.power_decay(0.9, 0.3))
+    result = jaxilc.run(policy, plant, u0, 6)
+    assert np.all(np.asarray(result.status) == jaxilc.Status.SOLVED)
+    limits = [float(problem.a_max), float(problem.j_max)]
+    for u in result.u:
+        viol = float(problem.constraint_violation(u))
+        assert viol <= 1e-7 * max(limits), viol
+    # the limits do bind along the way
+    for order, lim in ((2, limits[0]), (3, limits[1])):
+        assert max(float(jnp.abs(problem.difference(u, order)).max()) for u in result.u) > 0.99 * lim
+    assert result.rms[-1] < 0.2 * result.rms[0]
