@@ -198,6 +198,12 @@ def _rowmax(M):
     return jnp.max(jnp.abs(M), axis=1, initial=0.0)
 
 
+def _scale_bound(bound, factor):
+    """``factor * bound``, leaving infinite bounds infinite with a zero (not NaN) gradient."""
+    finite = jnp.isfinite(bound)
+    return jnp.where(finite, factor * jnp.where(finite, bound, 0.0), bound)
+
+
 def ruiz_equilibrate(qp: QP, iterations: int = 10) -> tuple[QP, Scaling]:
     r"""Ruiz equilibration of the KKT matrix, then cost scaling (as OSQP does).
 
@@ -228,10 +234,10 @@ def ruiz_equilibrate(qp: QP, iterations: int = 10) -> tuple[QP, Scaling]:
         A=e[:, None] * qp.A * d[None, :],
         b=e * qp.b,
         C=f[:, None] * qp.C * d[None, :],
-        l=f * qp.l,
-        u=f * qp.u,
-        lb=qp.lb / d,
-        ub=qp.ub / d,
+        l=_scale_bound(qp.l, f),
+        u=_scale_bound(qp.u, f),
+        lb=_scale_bound(qp.lb, 1.0 / d),
+        ub=_scale_bound(qp.ub, 1.0 / d),
     )
     return scaled, Scaling(d, e, f, c)
 

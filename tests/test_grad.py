@@ -1,0 +1,60 @@
+"""jax.grad through run() against central finite differences (float64, tight QP tolerance)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxilc
+from jaxilc.demo import servo_plant
+
+K = 3
+SOLVER = jaxilc.QPSolver(eps_abs=1e-12)
+
+
+def _fd(f, x, h):
+    return (f(x + h) - f(x - h)) / (2 * h)
+
+
+@pytest.fixture
+def setting(nonlinear_system):
+    problem, plant, model = nonlinear_system
+    # a model that is linear in its friction parameter, so we can differentiate w.r.t. it
+    return problem, plant, model
+
+
+def final_rms(problem, plant, model, *, eta0=0.7, c=0.5, qa=1e6, u0=None, formulation="condensed"):
+    prob = jaxilc.TrackingProblem(problem.target, problem.dt, Qa=qa, Ra=1e-2, a_max=problem.a_max, j_max=problem.j_max)
+    policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(eta0, c), solver=SOLVER, formulation=formulation)
+    u0 = prob.target if u0 is None else u0
+    return jaxilc.run(policy, plant, u0, K).rms[-1]
+
+
+@pytest.mark.parametrize("name,x0,h", [("eta0", 0.7, 1e-5), ("c", 0.5, 1e-5), ("qa", 1e6, 10.0)])
+def test_grad_of_final_rms_wrt_schedule_and_weight(setting, name, x0, h):
+    problem, plant, model = setting
+    f = lambda x: final_rms(problem, plant, model, **{name: x})  # noqa: E731
+    g = jax.grad(f)(x0)
+    fd = _fd(f, x0, h)
+    assert abs(float(fd)) > 0
+    np.testing.assert_allclose(g, fd, rtol=1e-4)
+
+
+def test_grad_wrt_u0_and_model_parameter(setting):
+    problem, plant, _ = setting
+    direction = jnp.asarray(np.random.default_rng(0).standard_normal(problem.target.shape)) * 1e-4
+    f = lambda t: final_rms(problem, plant, plant, u0=problem.target + t * direction)  # noqa: E731
+    np.testing.assert_allclose(jax.grad(f)(0.0), _fd(f, 0.0, 1e-3), rtol=1e-4)
+
+    def with_friction(fc):
+        model = servo_plant(problem.dt, omega_n=2 * np.pi * 8.0, friction=fc, v_s=0.01, coupling=0.0)
+        return final_rms(problem, plant, model)
+
+    g = jax.grad(with_friction)(0.2)
+    np.testing.assert_allclose(g, _fd(with_friction, 0.2, 1e-5), rtol=1e-4)
+
+
+def test_grad_through_the_full_form_matches_condensed(setting):
+    problem, plant, model = setting
+    grads = [jax.grad(lambda e: final_rms(problem, plant, model, eta0=e, formulation=f))(0.7) for f in ("condensed", "full")]
+    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-5)

@@ -1,0 +1,135 @@
+"""Bad input gets a ValueError that names the argument, before any tracing."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxilc
+
+TARGET = jnp.zeros((10, 2))
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(target=jnp.zeros(10)), "target"),
+        (dict(target=jnp.zeros((2, 2))), "target"),
+        (dict(target=TARGET.at[0, 0].set(jnp.nan)), "target"),
+        (dict(dt=0.0), "dt"),
+        (dict(dt=-0.1), "dt"),
+        (dict(dt=float("inf")), "dt"),
+        (dict(Qa=-1.0), "Qa"),
+        (dict(Qa=[1.0, -1.0]), "Qa"),
+        (dict(Qa=[1.0, 2.0, 3.0]), "Qa"),
+        (dict(Qa=[[1.0, 2.0], [2.0, 1.0]]), "Qa"),
+        (dict(Qa=[[1.0, 0.5], [0.0, 1.0]]), "Qa"),
+        (dict(Qa=np.inf), "Qa"),
+        (dict(Ra=-1e-2), "Ra"),
+        (dict(Ra=np.nan), "Ra"),
+        (dict(v_max=-1.0), "v_max"),
+        (dict(a_max=0.0), "a_max"),
+        (dict(j_max=[1.0, np.nan]), "j_max"),
+        (dict(a_max=[1.0, 2.0], j_max=[1.0, 2.0, 3.0]), "axes"),
+        (dict(workspace=(1.0,)), "workspace"),
+        (dict(workspace=(1.0, -1.0)), "workspace"),
+        (dict(workspace=(0.0, 0.0)), "workspace"),
+        (dict(workspace=([-1.0, -1.0, -1.0], 1.0)), "workspace lower"),
+        (dict(workspace=(0.5, 1.0)), "target leaves the workspace"),
+    ],
+)
+def test_tracking_problem_rejects(kwargs, match):
+    args = dict(target=TARGET, dt=0.1)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        jaxilc.TrackingProblem(args.pop("target"), args.pop("dt"), **args)
+
+
+def test_infinite_limits_and_unbounded_workspace_axes_are_allowed():
+    prob = jaxilc.TrackingProblem(TARGET, 0.1, v_max=[1.0, np.inf], workspace=([-1.0, -np.inf], [1.0, np.inf]))
+    assert prob.n_inputs == 2
+
+
+@pytest.fixture
+def problem():
+    return jaxilc.TrackingProblem(TARGET, 0.1, a_max=1.0)
+
+
+def identity(u):
+    return u
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(hessian="newton"), "hessian"),
+        (dict(formulation="sparse"), "formulation"),
+        (dict(solver="no-such-solver"), "solver"),
+        (dict(solver=3), "solver"),
+        (dict(step_size=-1.0), "step_size"),
+        (dict(step_size=0.0), "step_size"),
+        (dict(tol=-1.0), "tol"),
+        (dict(jacobian="central"), "jacobian"),
+    ],
+)
+def test_policy_rejects(problem, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        jaxilc.SQPILC(problem, identity, **kwargs)
+
+
+def test_policy_rejects_bad_problem_and_model(problem):
+    with pytest.raises(ValueError, match="problem"):
+        jaxilc.SQPILC("problem", identity)
+    with pytest.raises(ValueError, match="model"):
+        jaxilc.SQPILC(problem, "model")
+
+
+@pytest.mark.parametrize(
+    "eta0,c,match", [(0.0, 0.5, "eta0"), (-1.0, 0.5, "eta0"), (1.0, -0.5, "c"), (np.nan, 0.5, "eta0"), ([1.0], 0.5, "eta0")]
+)
+def test_power_decay_rejects(eta0, c, match):
+    with pytest.raises(ValueError, match=match):
+        jaxilc.power_decay(eta0, c)
+
+
+def test_solver_settings_rejected():
+    with pytest.raises(ValueError, match="eps_abs"):
+        jaxilc.QPSolver(eps_abs=0.0, eps_rel=0.0)
+    with pytest.raises(ValueError, match="max_iter"):
+        jaxilc.QPSolver(max_iter=0)
+
+
+@pytest.mark.parametrize(
+    "u0,plant,kwargs,match",
+    [
+        (jnp.zeros((9, 2)), identity, {}, "u0 has 9 samples"),
+        (jnp.zeros(10), identity, {}, "u0"),
+        (TARGET.at[3, 1].set(jnp.inf), identity, {}, "u0"),
+        (jnp.zeros((10, 3)), lambda u: u, {}, "model output"),
+        (TARGET, lambda u: u[:, :1], {}, "plant output"),
+        (TARGET, "plant", {}, "plant"),
+        (TARGET, identity, dict(noise_std=-1.0), "noise_std"),
+        (TARGET, identity, dict(noise_std=1e-3), "key"),
+        (TARGET, identity, dict(iterations=0), "iterations"),
+        (TARGET, identity, dict(iterations=2.5), "iterations"),
+    ],
+)
+def test_run_rejects(problem, u0, plant, kwargs, match):
+    policy = jaxilc.SQPILC(problem, identity)
+    iterations = kwargs.pop("iterations", 2)
+    with pytest.raises(ValueError, match=match):
+        jaxilc.run(policy, plant, u0, iterations, **kwargs)
+
+
+def test_init_and_step_reject_wrong_shapes(problem):
+    policy = jaxilc.SQPILC(problem, identity)
+    with pytest.raises(ValueError, match="y0"):
+        policy.init(TARGET, jnp.zeros((10, 3)))
+    state = policy.init(TARGET, TARGET)
+    with pytest.raises(ValueError, match="y"):
+        policy.step(state, jnp.zeros((9, 2)))
+
+
+def test_input_axes_must_match_per_axis_settings():
+    prob = jaxilc.TrackingProblem(TARGET, 0.1, a_max=[1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="u0 has 2 axes"):
+        jaxilc.run(jaxilc.SQPILC(prob, identity), identity, TARGET, 1)
