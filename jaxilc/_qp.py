@@ -204,7 +204,7 @@ def _scale_bound(bound, factor):
     return jnp.where(finite, factor * jnp.where(finite, bound, 0.0), bound)
 
 
-def ruiz_equilibrate(qp: QP, iterations: int = 10) -> tuple[QP, Scaling]:
+def ruiz_equilibrate(qp: QP, iterations: int = 5) -> tuple[QP, Scaling]:
     r"""Ruiz equilibration of the KKT matrix, then cost scaling (as OSQP does).
 
     Repeatedly divides each variable and each constraint row by the square root of the

@@ -56,7 +56,10 @@ class QPSolver:
             QPs without a box). Off by default: on the tests' problems it saved ~25% of
             the iterations but left errors of 1e-9 m in u where a cold start gives 1e-13.
         scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`).
-        num_threads: threads for a batched ProxSuite solve (default: all cores).
+        proxsuite_preconditioner: let ProxSuite run its own Ruiz preconditioner too. Off
+            by default when ``scaling`` is on: the problem is already equilibrated and
+            ProxSuite's C++ pass cost more than the solve itself (≈80 ms at N = 314).
+        num_threads: threads for a batched ProxSuite solve (default: ProxSuite's choice).
         options: extra keyword arguments for a qpsolvers backend.
     """
 
@@ -66,10 +69,13 @@ class QPSolver:
     max_iter: int = 10_000
     warm_start: bool = False
     scaling: bool = True
+    proxsuite_preconditioner: bool | None = None
     num_threads: int | None = None
     options: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self):
+        if self.proxsuite_preconditioner is None:
+            object.__setattr__(self, "proxsuite_preconditioner", not self.scaling)
         if self.backend != "proxsuite":
             import qpsolvers
 
@@ -114,47 +120,50 @@ def _proxsuite_status(status) -> Status:
 
 
 def _solve_proxsuite(problems, warms, cfg: QPSolver):
-    """One QP: warm-started ``solve(x, y, z)`` (unless it has a box). A batch: one
-    ``solve_in_parallel`` call (ProxSuite's batch API takes no initial guess: it starts cold)."""
+    """ProxSuite's dense API. One QP: ``solve()``, warm-started if asked (and box-free).
+    A box-free batch: one ``BatchQP`` built in place and one ``solve_in_parallel`` call
+    (which takes no initial guess: a batch starts cold). A batch with a box: one by one,
+    since ``BatchQP`` builds box-free QPs and copying QPs into a ``VectorQP`` cost more
+    than solving them (≈0.2 s per QP at N = 314)."""
     import proxsuite
 
     dense = proxsuite.proxqp.dense
+    boxes = [bool(np.isfinite(qp.lb).any() or np.isfinite(qp.ub).any()) for qp in problems]
+    batched = len(problems) > 1 and not any(boxes)
+    batch = dense.BatchQP(len(problems)) if batched else None
     handles = []
-    for qp in problems:
+    for qp, has_box in zip(problems, boxes):
         n, n_eq, n_in = qp.q.shape[0], qp.b.shape[0], qp.l.shape[0]
-        has_box = bool(np.isfinite(qp.lb).any() or np.isfinite(qp.ub).any())
-        h = dense.QP(n, n_eq, n_in, has_box)
+        h = batch.init_qp_in_place(n, n_eq, n_in) if batched else dense.QP(n, n_eq, n_in, has_box)
         h.settings.eps_abs = cfg.eps_abs
         h.settings.eps_rel = cfg.eps_rel
         h.settings.max_iter = cfg.max_iter
         h.settings.verbose = False
         # ProxSuite accepts inf bounds but runs several times slower with them.
         l, u, lb, ub = (np.clip(a, -_BIG, _BIG) for a in (qp.l, qp.u, qp.lb, qp.ub))
-        h.init(qp.P, qp.q, qp.A, qp.b, qp.C, l, u, *((lb, ub) if has_box else ()))
-        handles.append((h, has_box))
-    if len(handles) == 1:
-        (h, has_box), warm = handles[0], warms[0]
-        if cfg.warm_start and not has_box:
-            # ProxSuite 0.8's warm start takes no box multipliers and misbehaves with a box
-            # (empty or infeasible results), so a boxed QP always starts cold.
-            h.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
-            h.solve(warm.x, warm.y, warm.z)
-        else:
-            h.solve()
-        solved = [h]
-    else:
-        batch = dense.VectorQP()
-        for h, _ in handles:
-            batch.append(h)
+        h.init(
+            qp.P, qp.q, qp.A, qp.b, qp.C, l, u, *((lb, ub) if has_box else ()),
+            compute_preconditioner=cfg.proxsuite_preconditioner,
+        )
+        handles.append(h)
+    if batched:
         dense.solve_in_parallel(batch, num_threads=cfg.num_threads)
-        solved = [batch[i] for i in range(len(handles))]  # the batch holds copies
+    else:
+        for h, warm, has_box in zip(handles, warms, boxes):
+            if cfg.warm_start and not has_box and len(handles) == 1:
+                # ProxSuite 0.8's warm start takes no box multipliers and misbehaves with a
+                # box (empty or infeasible results), so a boxed QP always starts cold.
+                h.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START
+                h.solve(warm.x, warm.y, warm.z)
+            else:
+                h.solve()
     out = []
-    for h, (_, has_box), warm in zip(solved, handles, warms):
+    for h, warm, has_box in zip(handles, warms, boxes):
         r = h.results
         n_in = warm.z.shape[0]
         z = np.asarray(r.z)
         z_box = z[n_in:] if has_box else np.zeros_like(warm.x)
-        sol = QPSolution(np.asarray(r.x), np.asarray(r.y), z[:n_in], z_box)
+        sol = QPSolution(np.array(r.x), np.array(r.y), z[:n_in].copy(), z_box.copy())
         out.append((sol, _proxsuite_status(r.info.status), r.info.iter))
     return out
 
