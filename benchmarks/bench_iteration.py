@@ -26,7 +26,8 @@ from jaxilc._qp import build_full
 from jaxilc.demo import lissajous_target, servo_plant
 
 DT = 1 / 400
-EPS = 1e-9
+EPS = 1e-12  # jaxilc default
+EPS_OSQP = 1e-9  # OSQP (with polishing) reaches ~1e-8 solution error here; tighter stalls
 
 
 def median_time(fn, repeats: int) -> float:
@@ -82,7 +83,7 @@ def bench_casadi(policy, pairs, repeats):
         P, q, A, b, C, l, u, lb, ub = qp
         Acon = np.vstack([A, C])
         h, a = sparse_dm(P), sparse_dm(Acon)
-        opts = {"osqp": {"eps_abs": EPS, "eps_rel": EPS, "max_iter": 200_000, "verbose": False, "polish": True},
+        opts = {"osqp": {"eps_abs": EPS_OSQP, "eps_rel": EPS_OSQP, "max_iter": 200_000, "verbose": False, "polish": True},
                 "error_on_fail": False}
         solver = ca.conic("S", "osqp", {"h": h.sparsity(), "a": a.sparsity()}, opts)
         big = 1e20
@@ -93,8 +94,11 @@ def bench_casadi(policy, pairs, repeats):
         x = np.asarray(solver(**args)["x"]).ravel()
         ours = policy.solve_subproblem(state, y)[0]
         ours_x = np.concatenate([np.asarray(ours.du).ravel(), np.asarray(ours.dp).ravel()])
-        rel = np.abs(x - ours_x).max() / np.abs(ours_x).max()
-        rows.append((t, rel, solver.stats()["return_status"]))
+        ref = policy.solve_subproblem(state, y, solver=jaxilc.QPSolver(backend="clarabel", eps_abs=1e-12))[0]
+        ref_x = np.concatenate([np.asarray(ref.du).ravel(), np.asarray(ref.dp).ravel()])
+        rel = lambda a: np.abs(a - ref_x).max() / np.abs(ref_x).max()  # noqa: E731
+        rows.append((t, rel(x), rel(ours_x), np.abs(x - ours_x).max() / np.abs(ours_x).max(),
+                     solver.stats()["return_status"]))
     return rows
 
 
@@ -105,10 +109,13 @@ def main():
     R = args.repeats
     problem, plant, linear, nonlinear = setup()
     u0 = problem.target
-    print(f"N = {problem.n_samples}, 2 axes, eps_abs = {EPS:g}, median of {R} repeats, {jax.devices()[0].platform}")
+    print(f"N = {problem.n_samples}, 2 axes, ProxSuite eps_abs = {EPS:g}, OSQP eps = {EPS_OSQP:g} + polish, "
+          f"median of {R} repeats, {jax.devices()[0].platform}")
 
     print("\n1-2. one SQP-ILC iteration (policy.step) vs OSQP through CasADi on the same QP")
-    print(f"{'model':<28}{'jaxilc step [ms]':>18}{'qp iters':>10}{'CasADi+OSQP [ms]':>19}{'ratio':>8}{'rel. diff':>11}  osqp status")
+    print("   rel. diff = max|x_osqp - x_ours| / max|x_ours|; err = the same against Clarabel at 1e-12")
+    print(f"{'model':<28}{'jaxilc step [ms]':>18}{'qp iters':>10}{'CasADi+OSQP [ms]':>19}{'ratio':>8}"
+          f"{'rel. diff':>11}{'err ours':>11}{'err osqp':>11}  osqp status")
     summary = {}
     for name, model, jac in [
         ("linear (constant F)", linear, (lambda F: (lambda u: F))(jaxilc.model_jacobian(linear, u0))),
@@ -123,10 +130,11 @@ def main():
             iters.append(int(policy.step(state, y)[1].qp_iterations))
         cas = bench_casadi(policy, pairs, max(3, R // 5))
         t_ours, t_cas = statistics.median(times), statistics.median([c[0] for c in cas])
-        rel = max(c[1] for c in cas)
+        err_osqp, err_ours, diff = (max(c[i] for c in cas) for i in (1, 2, 3))
         summary[name] = (t_ours, t_cas)
         print(f"{name:<28}{1e3 * t_ours:18.2f}{statistics.median(iters):10.0f}{1e3 * t_cas:19.2f}"
-              f"{t_cas / t_ours:8.1f}{rel:11.1e}  {', '.join(sorted({c[2] for c in cas}))}")
+              f"{t_cas / t_ours:8.1f}{diff:11.1e}{err_ours:11.1e}{err_osqp:11.1e}  "
+              f"{', '.join(sorted({c[4] for c in cas}))}")
 
     print("\n3. variants (nonlinear model, median over the same 3 iterations)")
     variants = {
@@ -134,6 +142,7 @@ def main():
         "full form (paper's variables)": dict(formulation="full"),
         "condensed, no Ruiz scaling": dict(solver=jaxilc.QPSolver(eps_abs=EPS, scaling=False, max_iter=100_000)),
         "condensed, warm start": dict(solver=jaxilc.QPSolver(eps_abs=EPS, warm_start=True)),
+        "condensed, eps_abs 1e-9": dict(solver=jaxilc.QPSolver(eps_abs=1e-9)),
         "condensed, jacrev": dict(jacobian="rev"),
         "condensed, qpsolvers 'proxqp'": dict(solver=jaxilc.QPSolver(backend="proxqp", eps_abs=EPS)),
     }

@@ -168,6 +168,9 @@ class SQPILC:
         u0 = self.check_input(u0)
         y0 = as_array(y0, "y0", ndim=2)
         check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
+        return self._init(u0, y0)
+
+    def _init(self, u0: jax.Array, y0: jax.Array) -> ILCState:
         return ILCState(
             u=u0,
             p=y0,
@@ -206,20 +209,24 @@ class SQPILC:
             z_box = z_box.at[n_u:].set(state.sigma[n_lim:])
         return QPSolution(jnp.zeros(n_u + state.p.size), state.lam, state.sigma[:n_lim], z_box)
 
-    def solve_subproblem(self, state: ILCState, y: jax.Array) -> tuple[Step, jax.Array, jax.Array]:
-        """The QP step ``(Δu, Δp, λ*, σ*)`` at ``state`` for measurement ``y``, with status, iterations."""
+    def solve_subproblem(
+        self, state: ILCState, y: jax.Array, solver=None
+    ) -> tuple[Step, jax.Array, jax.Array]:
+        """The QP step ``(Δu, Δp, λ*, σ*)`` at ``state`` for measurement ``y``, with status
+        and solver iterations; ``solver`` overrides the policy's (e.g. to compare backends)."""
+        solver = self.solver if solver is None else as_solver(solver)
         u, p = state.u, state.p
         F = self.jacobian(u) if callable(self.jacobian) else model_jacobian(self.model, u, self.jacobian)
         R = self._hessian_u(u, state.lam)
         build = build_condensed if self.formulation == "condensed" else build_full
         qp = build(self.problem, u, p, y, F, R)
         warm = self._warm(state, u.size)
-        if self.solver.scaling:
+        if solver.scaling:
             qp_s, scaling = ruiz_equilibrate(qp)
-            sol, status, iters = solve_qp(qp_s, self.solver, scale_solution(warm, scaling))
+            sol, status, iters = solve_qp(qp_s, solver, scale_solution(warm, scaling))
             sol = unscale_solution(sol, scaling)
         else:
-            sol, status, iters = solve_qp(qp, self.solver, warm)
+            sol, status, iters = solve_qp(qp, solver, warm)
         if self.formulation == "condensed":
             step = step_from_condensed(self.problem, sol, u, p, y, F)
         else:

@@ -190,14 +190,6 @@ def _inv_sqrt(norm):
     return jnp.where(norm > 0, 1.0 / jnp.sqrt(jnp.where(norm > 0, norm, 1.0)), 1.0)
 
 
-def _colmax(M):
-    return jnp.max(jnp.abs(M), axis=0, initial=0.0)
-
-
-def _rowmax(M):
-    return jnp.max(jnp.abs(M), axis=1, initial=0.0)
-
-
 def _scale_bound(bound, factor):
     """``factor * bound``, leaving infinite bounds infinite with a zero (not NaN) gradient."""
     finite = jnp.isfinite(bound)
@@ -214,19 +206,24 @@ def ruiz_equilibrate(qp: QP, iterations: int = 5) -> tuple[QP, Scaling]:
     (:func:`unscale_solution`); only the solver's path changes.
     """
 
+    absP, absA, absC = jnp.abs(qp.P), jnp.abs(qp.A), jnp.abs(qp.C)
+
+    def colmax(M, rows):  # max_i |M_ij| rows_i, without forming the scaled matrix
+        return jnp.max(M * rows[:, None], axis=0, initial=0.0)
+
+    def rowmax(M, cols):
+        return jnp.max(M * cols[None, :], axis=1, initial=0.0)
+
     def sweep(_, s):
         d, e, f = s
-        Ps = d[:, None] * qp.P * d[None, :]
-        As = e[:, None] * qp.A * d[None, :]
-        Cs = f[:, None] * qp.C * d[None, :]
-        col = jnp.maximum(jnp.maximum(_colmax(Ps), _colmax(As)), _colmax(Cs))
-        return d * _inv_sqrt(col), e * _inv_sqrt(_rowmax(As)), f * _inv_sqrt(_rowmax(Cs))
+        col = d * jnp.maximum(jnp.maximum(colmax(absP, d), colmax(absA, e)), colmax(absC, f))
+        return d * _inv_sqrt(col), e * _inv_sqrt(e * rowmax(absA, d)), f * _inv_sqrt(f * rowmax(absC, d))
 
     ones = lambda a: jnp.ones(a.shape[0], qp.q.dtype)  # noqa: E731
     d, e, f = jax.lax.fori_loop(0, iterations, sweep, (ones(qp.q), ones(qp.b), ones(qp.l)))
     Ps = d[:, None] * qp.P * d[None, :]
     qs = d * qp.q
-    scale = jnp.maximum(jnp.mean(_colmax(Ps)), jnp.max(jnp.abs(qs), initial=0.0))
+    scale = jnp.maximum(jnp.mean(d * colmax(absP, d)), jnp.max(jnp.abs(qs), initial=0.0))
     c = jnp.clip(1.0 / jnp.where(scale > 0, scale, 1.0), 1e-8, 1e8)
     scaled = QP(
         P=c * Ps,

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxilc._checks import as_array, check_nonnegative, is_concrete
-from jaxilc._policy import SQPILC, Plant
+from jaxilc._policy import SQPILC, Plant, StepInfo
 from jaxilc._solver import Status
 
 
@@ -91,10 +91,10 @@ def run(
             return policy._step(state, y)
 
         def frozen(state):
-            z = jnp.zeros((), jnp.float64)
-            info = jax.eval_shape(take_step, state)
-            info = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), info[1])
-            return state, info._replace(status=jnp.int32(Status.CONVERGED), step_norm=z, eta=z)
+            zero = jnp.zeros((), jnp.float64)
+            info = StepInfo(jnp.zeros_like(state.u), jnp.zeros_like(state.p), zero, zero,
+                            jnp.int32(Status.CONVERGED), jnp.zeros((), jnp.int32))
+            return state, info
 
         state, info = jax.lax.cond(done, frozen, take_step, state)
         done = done | ((info.status == Status.SOLVED) & (info.step_norm < policy.tol))
@@ -103,7 +103,7 @@ def run(
         return (state, y_next, done), outputs
 
     y0, rms0 = experiment(u0, keys[0])
-    state0 = policy.init(u0, y0)
+    state0 = policy._init(u0, y0)  # arguments checked above; a failed y0 is a status
     _, (u, y, p, rms, norm, eta, status, iters) = jax.lax.scan(
         iteration, (state0, y0, jnp.zeros((), bool)), keys[1:]
     )

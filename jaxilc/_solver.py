@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
+import os
 from typing import Any
 
 import jax
@@ -50,7 +51,10 @@ class QPSolver:
         backend: ``"proxsuite"`` for ProxSuite's own dense API (warm start, native
             two-sided rows and box, ``solve_in_parallel`` for batches), or any qpsolvers
             backend name (``"proxqp"``, ``"clarabel"``, ``"osqp"``, ...) for comparison.
-        eps_abs, eps_rel: stopping tolerances (on the scaled problem, see ``scaling``).
+        eps_abs, eps_rel: stopping tolerances on the residuals of the (scaled) problem. They
+            bound residuals, not the error in ``x``: at N = 314, 1e-9 left a relative
+            error of 3e-6 in Δu (against Clarabel at 1e-12), 1e-12 leaves 2e-9 for about
+            20% more time, hence the default.
         max_iter: iteration limit; reaching it is reported as ``Status.MAX_ITER``.
         warm_start: start ProxSuite from the previous iteration's multipliers (single
             QPs without a box). Off by default: on the tests' problems it saved ~25% of
@@ -59,12 +63,13 @@ class QPSolver:
         proxsuite_preconditioner: let ProxSuite run its own Ruiz preconditioner too. Off
             by default when ``scaling`` is on: the problem is already equilibrated and
             ProxSuite's C++ pass cost more than the solve itself (≈80 ms at N = 314).
-        num_threads: threads for a batched ProxSuite solve (default: ProxSuite's choice).
+        num_threads: threads for a batched ProxSuite solve (default: every core; XLA is
+            idle while the callback runs).
         options: extra keyword arguments for a qpsolvers backend.
     """
 
     backend: str = "proxsuite"
-    eps_abs: float = 1e-9
+    eps_abs: float = 1e-12
     eps_rel: float = 0.0
     max_iter: int = 10_000
     warm_start: bool = False
@@ -147,7 +152,7 @@ def _solve_proxsuite(problems, warms, cfg: QPSolver):
         )
         handles.append(h)
     if batched:
-        dense.solve_in_parallel(batch, num_threads=cfg.num_threads)
+        dense.solve_in_parallel(batch, num_threads=cfg.num_threads or os.cpu_count())
     else:
         for h, warm, has_box in zip(handles, warms, boxes):
             if cfg.warm_start and not has_box and len(handles) == 1:

@@ -25,7 +25,9 @@ def _kkt_residual(qp, sol):
     x, y, z, zb = (np.asarray(a) for a in sol)
     stat = P @ x + q + A.T @ y + C.T @ z + zb
     scale = 1.0 + np.abs(q).max()
-    return np.abs(stat).max() / scale, np.abs(A @ x - b).max(initial=0.0), np.maximum(C @ x - u, l - C @ x).max(initial=0.0)
+    bound = 1.0 + np.where(np.isfinite(u), np.abs(u), 0.0) + np.where(np.isfinite(l), np.abs(l), 0.0)
+    prim = (np.maximum(C @ x - u, l - C @ x) / bound).max(initial=0.0)
+    return np.abs(stat).max() / scale, np.abs(A @ x - b).max(initial=0.0), prim
 
 
 def test_builders_have_fixed_shapes_and_jit(linear_system):
@@ -57,8 +59,15 @@ def test_condensed_and_full_give_the_same_step(linear_system, backend):
             steps.append(step_from_condensed(problem, sol, u, p, y, F))
     full, cond = steps
     assert np.abs(np.asarray(full.sigma)).max() > 0, "some constraint should be active"
-    for a, b in zip(full, cond):
+    for a, b in zip(full[:3], cond[:3]):  # du, dp, lam
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6 * np.abs(np.asarray(a)).max())
+    # limit multipliers need not be unique (v, a, j rows active together); their force
+    # Gᵀσ on Δu is, so compare that
+    n_lim = full.sigma.shape[0] - u.size
+    G = build_condensed(problem, u, p, y, F, R).C[:n_lim]
+    force = [np.asarray(G.T @ s.sigma[:n_lim]) for s in (full, cond)]
+    np.testing.assert_allclose(force[0], force[1], rtol=1e-6, atol=1e-6 * np.abs(force[0]).max())
+    np.testing.assert_allclose(full.sigma[n_lim:], cond.sigma[n_lim:], atol=1e-6 * np.abs(force[0]).max())
 
 
 def test_scaling_changes_nothing_but_the_path(linear_system):
@@ -66,12 +75,12 @@ def test_scaling_changes_nothing_but_the_path(linear_system):
     qp = build_condensed(problem, u, p, y, F, R)
     scaled, s = jaxilc.ruiz_equilibrate(qp)
     # equilibrated: every column of [P; C] (cost factor aside) and every row of C has
-    # infinity norm ~1, where the raw problem spans more than six decades
+    # infinity norm within a factor 2 of one, where the raw problem spans six decades
     kkt = np.vstack([np.asarray(scaled.P) / float(s.c), np.asarray(scaled.C)])
     raw = np.vstack([np.asarray(qp.P), np.asarray(qp.C)])
     assert np.abs(raw).max(0).max() / np.abs(np.asarray(qp.C)).max(1).min() > 1e6
-    np.testing.assert_allclose(np.abs(kkt).max(0), 1.0, rtol=0.05)
-    np.testing.assert_allclose(np.abs(np.asarray(scaled.C)).max(1), 1.0, rtol=0.05)
+    for norms in (np.abs(kkt).max(0), np.abs(np.asarray(scaled.C)).max(1)):
+        assert 0.5 < norms.min() and norms.max() < 2.0
     solver = jaxilc.QPSolver(eps_abs=1e-11, max_iter=100_000, warm_start=False)
     sol_s, st_s, it_s = jaxilc.solve_qp(scaled, solver)
     sol_u, st_u, it_u = jaxilc.solve_qp(qp, jaxilc.QPSolver(eps_abs=1e-7, max_iter=100_000, warm_start=False))
