@@ -27,7 +27,7 @@ from jaxilc.demo import lissajous_target, servo_plant
 
 DT = 1 / 400
 EPS = 1e-12  # jaxilc default
-EPS_OSQP = 1e-9  # OSQP (with polishing) reaches ~1e-8 solution error here; tighter stalls
+EPS_OSQP = 1e-9  # with polishing; the error of its solution is printed beside ours
 
 
 def median_time(fn, repeats: int) -> float:
@@ -94,8 +94,10 @@ def bench_casadi(policy, pairs, repeats):
         x = np.asarray(solver(**args)["x"]).ravel()
         ours = policy.solve_subproblem(state, y)[0]
         ours_x = np.concatenate([np.asarray(ours.du).ravel(), np.asarray(ours.dp).ravel()])
-        ref = policy.solve_subproblem(state, y, solver=jaxilc.QPSolver(backend="clarabel", eps_abs=1e-12))[0]
+        ref, ref_status, _ = policy.solve_subproblem(state, y, solver=jaxilc.QPSolver(backend="clarabel", eps_abs=1e-12))
         ref_x = np.concatenate([np.asarray(ref.du).ravel(), np.asarray(ref.dp).ravel()])
+        if int(ref_status) != jaxilc.Status.SOLVED:  # Clarabel gave up: no reference here
+            ref_x = np.full_like(ref_x, np.nan)
         rel = lambda a: np.abs(a - ref_x).max() / np.abs(ref_x).max()  # noqa: E731
         rows.append((t, rel(x), rel(ours_x), np.abs(x - ours_x).max() / np.abs(ours_x).max(),
                      solver.stats()["return_status"]))
@@ -114,6 +116,7 @@ def main():
 
     print("\n1-2. one SQP-ILC iteration (policy.step) vs OSQP through CasADi on the same QP")
     print("   rel. diff = max|x_osqp - x_ours| / max|x_ours|; err = the same against Clarabel at 1e-12")
+    print("   (over the QPs of the first 3 iterations; err skips QPs where Clarabel gave up, -inf if all)")
     print(f"{'model':<28}{'jaxilc step [ms]':>18}{'qp iters':>10}{'CasADi+OSQP [ms]':>19}{'ratio':>8}"
           f"{'rel. diff':>11}{'err ours':>11}{'err osqp':>11}  osqp status")
     summary = {}
@@ -130,31 +133,33 @@ def main():
             iters.append(int(policy.step(state, y)[1].qp_iterations))
         cas = bench_casadi(policy, pairs, max(3, R // 5))
         t_ours, t_cas = statistics.median(times), statistics.median([c[0] for c in cas])
-        err_osqp, err_ours, diff = (max(c[i] for c in cas) for i in (1, 2, 3))
+        err_osqp, err_ours, diff = (np.nanmax([c[i] for c in cas] + [-np.inf]) for i in (1, 2, 3))
         summary[name] = (t_ours, t_cas)
         print(f"{name:<28}{1e3 * t_ours:18.2f}{statistics.median(iters):10.0f}{1e3 * t_cas:19.2f}"
               f"{t_cas / t_ours:8.1f}{diff:11.1e}{err_ours:11.1e}{err_osqp:11.1e}  "
               f"{', '.join(sorted({c[4] for c in cas}))}")
 
-    print("\n3. variants (nonlinear model, median over the same 3 iterations)")
+    print("\n3. variants (nonlinear model, median over the QPs of the first 3 iterations)")
+    # name: (policy options, repeats); the unscaled solve is slow, so it is timed once
     variants = {
-        "condensed, scaled (default)": dict(),
-        "full form (paper's variables)": dict(formulation="full"),
-        "condensed, no Ruiz scaling": dict(solver=jaxilc.QPSolver(eps_abs=EPS, scaling=False, max_iter=100_000)),
-        "condensed, warm start": dict(solver=jaxilc.QPSolver(eps_abs=EPS, warm_start=True)),
-        "condensed, eps_abs 1e-9": dict(solver=jaxilc.QPSolver(eps_abs=1e-9)),
-        "condensed, jacrev": dict(jacobian="rev"),
-        "condensed, qpsolvers 'proxqp'": dict(solver=jaxilc.QPSolver(backend="proxqp", eps_abs=EPS)),
+        "condensed, scaled (default)": ({}, R),
+        "full form (paper's variables)": (dict(formulation="full"), R),
+        "condensed, no Ruiz scaling": (dict(solver=jaxilc.QPSolver(scaling=False, max_iter=2000)), 1),
+        "condensed, warm start": (dict(solver=jaxilc.QPSolver(warm_start=True)), R),
+        "condensed, eps_abs 1e-9": (dict(solver=jaxilc.QPSolver(eps_abs=1e-9)), R),
+        "condensed, jacrev": (dict(jacobian="rev"), R),
+        "condensed, qpsolvers 'proxqp'": (dict(solver=jaxilc.QPSolver(backend="proxqp")), R),
     }
     base = None
-    for name, kw in variants.items():
-        kw.setdefault("solver", jaxilc.QPSolver(eps_abs=EPS))
+    for name, (kw, reps) in variants.items():
         policy = jaxilc.SQPILC(problem, nonlinear, **kw)
-        pairs = states_along_a_run(policy, plant, u0, 3)
-        t = statistics.median(median_time(lambda: policy.step(s, y), R) for s, y in pairs)
-        it = statistics.median(int(policy.step(s, y)[1].qp_iterations) for s, y in pairs)
+        pairs = states_along_a_run(policy, plant, u0, 3 if reps > 1 else 1)
+        t = statistics.median(median_time(lambda: policy.step(s, y), reps) for s, y in pairs)
+        infos = [policy.step(s, y)[1] for s, y in pairs]
+        it = statistics.median(int(i.qp_iterations) for i in infos)
+        status = ", ".join(sorted({jaxilc.Status(int(i.status)).name for i in infos}))
         base = base or t
-        print(f"  {name:<34}{1e3 * t:9.2f} ms  {it:7.0f} qp iters  x{t / base:5.2f} of default")
+        print(f"  {name:<34}{1e3 * t:9.2f} ms  {it:7.0f} qp iters  x{t / base:5.2f} of default  {status}")
 
     print("\n4. batched runs: 16 noise realizations x 10 iterations, nonlinear model")
     policy = jaxilc.SQPILC(problem, nonlinear, solver=jaxilc.QPSolver(eps_abs=EPS))

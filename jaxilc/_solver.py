@@ -58,7 +58,8 @@ class QPSolver:
         max_iter: iteration limit; reaching it is reported as ``Status.MAX_ITER``.
         warm_start: start ProxSuite from the previous iteration's multipliers (single
             QPs without a box). Off by default: on the tests' problems it saved ~25% of
-            the iterations but left errors of 1e-9 m in u where a cold start gives 1e-13.
+            the iterations but left errors of 1e-9 m in u where a cold start gives 1e-13;
+            at N = 314 it saved 5% of the time (see docs/engine.md).
         scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`).
         proxsuite_preconditioner: let ProxSuite run its own Ruiz preconditioner too. Off
             by default when ``scaling`` is on: the problem is already equilibrated and

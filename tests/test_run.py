@@ -164,3 +164,14 @@ def test_exact_hessian(linear_system, nonlinear_system):
     assert float(res.rms[-1]) < float(res.rms[0])
     M = jnp.array([[2.0, 0.0], [0.0, -1.0]])
     np.testing.assert_allclose(psd_clip(M), [[2.0, 0.0], [0.0, 0.0]], atol=1e-15)
+
+
+def test_nested_vmap_over_keys_and_c(nonlinear_system):
+    """Two vmapped axes reach the solver as one batch with two leading dimensions."""
+    problem, plant, model = nonlinear_system
+    keys = jax.random.split(jax.random.key(5), 2)
+    cs = jnp.array([0.3, 0.8])
+    grid = jax.jit(jax.vmap(jax.vmap(lambda k, c: _run_noisy(problem, plant, model, k, c=c).rms, (0, None)), (None, 0)))
+    rms = grid(keys, cs)
+    assert rms.shape == (2, 2, K + 1)
+    np.testing.assert_allclose(rms[1, 0], _run_noisy(problem, plant, model, keys[0], c=0.8).rms, rtol=1e-7)
