@@ -94,8 +94,8 @@ class TrackingProblem:
         target = as_array(target, "target", ndim=2)
         if target.shape[0] < 4:
             raise ValueError(f"target needs at least 4 samples, got shape {target.shape}")
-        if isinstance(dt, jax.core.Tracer) or not np.isscalar(dt) and np.ndim(dt) != 0:
-            raise ValueError("dt must be a Python float (it is static)")
+        if isinstance(dt, jax.core.Tracer) or np.ndim(dt) != 0:
+            raise ValueError("dt must be a Python float (it is static, never traced)")
         dt = float(dt)
         if not np.isfinite(dt) or dt <= 0:
             raise ValueError(f"dt must be positive and finite, got {dt}")
