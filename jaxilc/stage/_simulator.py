@@ -1,0 +1,150 @@
+r"""A physics-based simulator of a 2-axis precision motion stage (the case study's "machine").
+
+Two axes in a gantry: the x carriage carries the y axis, so x moves ``m_x + m_y``. Each
+axis has a cascade controller tracking the reference ``u`` (position P with velocity
+feedforward, velocity PI), a force limit, friction and cogging, and a lightly damped
+structural mode between drive and tool tip:
+
+.. math::
+
+    v_{ref} &= K_p (u - q) + \dot u, \qquad
+    F = \mathrm{sat}\big(K_v (v_{ref} - v) + K_i \textstyle\int (v_{ref} - v)\big),
+    \quad \mathrm{sat}(F) = F_{max}\tanh(F / F_{max}) \\
+    m\,\ddot q &= F - b\,v - \big(F_c + (F_s - F_c)e^{-(v/v_{st})^2}\big)\tanh(v / v_\epsilon)
+        - F_{cog}\sin(2\pi q / \lambda_{cog}) + \kappa\, m\, \ddot q_{other} \\
+    \ddot\delta &= -\omega_s^2 \delta - 2\zeta_s\omega_s\dot\delta - \ddot q,
+    \qquad y = q + \delta
+
+(:math:`\dot u` the backward difference of the reference), integrated with ``substeps``
+semi-implicit Euler steps inside each sample, the reference held constant over a sample.
+The output is the tool tip at the end of each sample; the stage starts at rest at ``u[0]``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxilc._checks import as_array
+
+DT = 1 / 400  # sample time of the stage, s
+
+
+class StageParams(NamedTuple):
+    """Simulator parameters, SI units; per-axis fields are ``(x, y)`` pairs."""
+
+    mass: tuple = (4.0, 2.5)  #: moving mass of each carriage alone, kg (x also carries y)
+    kp: tuple = (120.0, 140.0)  #: position-loop gain, 1/s
+    kv: tuple = (900.0, 600.0)  #: velocity-loop gain, N s/m
+    ki: tuple = (3.0e4, 2.0e4)  #: velocity-loop integral gain, N/m
+    force_max: tuple = (60.0, 40.0)  #: actuator force limit, N
+    viscous: tuple = (8.0, 6.0)  #: viscous friction, N s/m
+    coulomb: tuple = (2.0, 1.5)  #: Coulomb friction, N
+    stiction: tuple = (3.0, 2.2)  #: static (Stribeck peak) friction, N
+    stribeck_velocity: tuple = (0.005, 0.005)  #: Stribeck velocity, m/s
+    smooth_velocity: tuple = (5e-4, 5e-4)  #: velocity scale of the smooth sign, m/s
+    cogging: tuple = (0.4, 0.3)  #: cogging force amplitude, N
+    cogging_pitch: tuple = (0.016, 0.016)  #: cogging period in position, m
+    mode_frequency: tuple = (2 * np.pi * 110.0, 2 * np.pi * 140.0)  #: structural mode, rad/s
+    mode_damping: tuple = (0.03, 0.04)  #: structural mode damping ratio
+    coupling: tuple = (0.01, 0.02)  #: cross-axis acceleration coupling (x<-y, y<-x)
+    substeps: int = 10  #: integration steps per sample
+
+
+_POSITIVE = ("mass", "kp", "kv", "ki", "force_max", "stribeck_velocity", "smooth_velocity",
+             "cogging_pitch", "mode_frequency", "mode_damping")
+_NONNEGATIVE = ("viscous", "coulomb", "stiction", "cogging")
+
+
+def _checked(params: StageParams | None) -> StageParams:
+    params = StageParams() if params is None else params
+    if not isinstance(params, StageParams):
+        raise ValueError(f"params must be a StageParams, got {type(params).__name__}")
+    if isinstance(params.substeps, bool) or not isinstance(params.substeps, int) or params.substeps < 1:
+        raise ValueError(f"params.substeps must be a positive int, got {params.substeps!r}")
+    values = {}
+    for name in StageParams._fields[:-1]:
+        arr = np.asarray(as_array(getattr(params, name), f"params.{name}", ndim=1))
+        if arr.shape != (2,):
+            raise ValueError(f"params.{name} must have one value per axis (x, y), got {arr.shape}")
+        if name in _POSITIVE and np.any(arr <= 0):
+            raise ValueError(f"params.{name} must be positive, got {arr}")
+        if name in _NONNEGATIVE and np.any(arr < 0):
+            raise ValueError(f"params.{name} must be non-negative, got {arr}")
+        values[name] = arr
+    if np.any(values["stiction"] < values["coulomb"]):
+        raise ValueError("params.stiction must be at least params.coulomb")
+    if np.any(np.abs(values["coupling"]) >= 0.5):
+        raise ValueError(f"params.coupling must be below 0.5 in magnitude, got {values['coupling']}")
+    h = DT / params.substeps
+    if np.any(values["mode_frequency"] * h > 0.5):
+        raise ValueError(
+            f"params.mode_frequency too high for {params.substeps} substeps: raise params.substeps"
+        )
+    params = StageParams(**{k: jnp.asarray(v) for k, v in values.items()}, substeps=params.substeps)
+    _check_stable(params)
+    return params
+
+
+def _substep(params: StageParams, state, u, u_dot):
+    q, v, integ, d, d_dot = state
+    p = params
+    h = DT / p.substeps
+    moving = p.mass + jnp.array([p.mass[1], 0.0])
+    v_ref = p.kp * (u - q) + u_dot
+    err = v_ref - v
+    force = p.force_max * jnp.tanh((p.kv * err + p.ki * integ) / p.force_max)
+    friction = (p.coulomb + (p.stiction - p.coulomb) * jnp.exp(-((v / p.stribeck_velocity) ** 2))) * jnp.tanh(
+        v / p.smooth_velocity
+    )
+    cog = p.cogging * jnp.sin(2 * jnp.pi * q / p.cogging_pitch)
+    acc_own = (force - p.viscous * v - friction - cog) / moving
+    acc = acc_own + p.coupling * acc_own[::-1]
+    v_next = v + h * acc
+    d_acc = -(p.mode_frequency**2) * d - 2 * p.mode_damping * p.mode_frequency * d_dot - acc
+    d_dot_next = d_dot + h * d_acc
+    return (q + h * v_next, v_next, integ + h * err, d + h * d_dot_next, d_dot_next)
+
+
+def _check_stable(params: StageParams) -> None:
+    """The closed loop linearised at rest must be stable (spectral radius below one)."""
+    zero = jnp.zeros(2)
+    state = (zero,) * 5
+
+    def flat_step(x):
+        s = tuple(x.reshape(5, 2))
+        return jnp.stack(_substep(params, s, zero, zero)).ravel()
+
+    J = np.asarray(jax.jacfwd(flat_step)(jnp.stack(state).ravel()))
+    radius = np.abs(np.linalg.eigvals(J)).max()
+    if not radius < 1.0:
+        raise ValueError(
+            f"params give an unstable closed loop (spectral radius {radius:.6f} >= 1 per substep): "
+            "lower params.kp/kv/ki or raise params.substeps"
+        )
+
+
+def simulator(params: StageParams | None = None):
+    """The high-fidelity stage: a pure function ``u (N, 2) -> y (N, 2)``, metres.
+
+    ``params`` is a :class:`StageParams` (defaults when ``None``), checked here once.
+    """
+    params = _checked(params)
+
+    def plant(u):
+        u_prev = jnp.concatenate([u[:1], u[:-1]])
+        u_dot = (u - u_prev) / DT
+
+        def sample(state, inputs):
+            u_k, du_k = inputs
+            state = jax.lax.fori_loop(0, params.substeps, lambda _, s: _substep(params, s, u_k, du_k), state)
+            return state, state[0] + state[3]
+
+        zero = jnp.zeros_like(u[0])
+        _, y = jax.lax.scan(sample, (u[0], zero, zero, zero, zero), (u, u_dot))
+        return y
+
+    return plant

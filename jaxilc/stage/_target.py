@@ -1,0 +1,71 @@
+"""The letter-'r' target: the outline of a lower-case 'r', one lap at constant path speed."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+# Geometry in millimetres before scaling (x to the right, y up): a stem x in [0, 2],
+# y in [0, 10], and a shoulder that is a quarter ring about O with outer radius RO and
+# inner radius RI, ending in a short arm. Sharp corners where straight pieces meet.
+_O = np.array([4.5, 6.5])
+_RO, _RI = 3.5, 1.8
+_ARM_END = 6.0
+_SCALE_M = 1.5e-3  # metres per drawing unit: the letter is 9 mm wide, 15 mm tall
+
+
+def _pieces():
+    """The closed outline as straight segments and arcs, counter-clockwise from (0, 0)."""
+    notch = _O[1] + np.sqrt(_RO**2 - (2.0 - _O[0]) ** 2)  # outer arc meets the stem's top right
+    start_angle = np.arctan2(notch - _O[1], 2.0 - _O[0])
+    top, inner_top = _O[1] + _RO, _O[1] + _RI
+    line = lambda a, b: ("line", np.array(a, float), np.array(b, float))  # noqa: E731
+    return [
+        line((2.0, 0.0), (2.0, _O[1])),  # stem, right edge, up to the shoulder's underside
+        line((2.0, _O[1]), (_O[0] - _RI, _O[1])),
+        ("arc", _RI, np.pi, np.pi / 2),  # shoulder underside, inner arc
+        line((_O[0], inner_top), (_ARM_END, inner_top)),  # arm, underside
+        line((_ARM_END, inner_top), (_ARM_END, top)),  # arm end
+        line((_ARM_END, top), (_O[0], top)),  # arm, top
+        ("arc", _RO, np.pi / 2, start_angle),  # shoulder, outer arc
+        line((2.0, notch), (2.0, 10.0)),  # notch between shoulder and stem top
+        line((2.0, 10.0), (0.0, 10.0)),  # stem top
+        line((0.0, 10.0), (0.0, 0.0)),  # stem, left edge
+        line((0.0, 0.0), (2.0, 0.0)),  # stem foot
+    ]
+
+
+def _length(piece):
+    if piece[0] == "line":
+        return float(np.linalg.norm(piece[2] - piece[1]))
+    _, r, a0, a1 = piece
+    return abs(a1 - a0) * r
+
+
+def _point(piece, s):
+    if piece[0] == "line":
+        _, a, b = piece
+        return a + (b - a) * (s / np.linalg.norm(b - a))
+    _, r, a0, a1 = piece
+    angle = a0 + np.sign(a1 - a0) * s / r
+    return _O + r * np.array([np.cos(angle), np.sin(angle)])
+
+
+def letter_r(n: int = 314) -> jnp.ndarray:
+    """Ξ, shape ``(n, 2)`` in metres: the 'r' outline, ``n`` equally spaced samples of one
+    closed lap (the sample after the last would be the first), centred on the origin.
+
+    At 400 Hz the default 314 samples take 0.785 s; the path is about 50 mm long, so the
+    speed is about 0.065 m/s and its sharp corners ask for far more than 2 m/s².
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 8:
+        raise ValueError(f"n must be an int >= 8, got {n!r}")
+    pieces = _pieces()
+    lengths = np.array([_length(p) for p in pieces])
+    ends = np.cumsum(lengths)
+    s = np.arange(n) * ends[-1] / n
+    which = np.searchsorted(ends, s, side="right")
+    starts = ends - lengths
+    pts = np.array([_point(pieces[i], si - starts[i]) for i, si in zip(which, s)])
+    pts = pts - 0.5 * (pts.min(0) + pts.max(0))
+    return jnp.asarray(pts * _SCALE_M)

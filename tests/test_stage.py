@@ -1,0 +1,99 @@
+"""The case study's simulator, target and problem (jaxilc.stage)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxilc
+import jaxilc.stage as stage
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return jax.jit(stage.simulator())
+
+
+def test_letter_r_is_a_closed_lap_at_constant_speed_inside_the_workspace():
+    xi = np.asarray(stage.letter_r())
+    assert xi.shape == (314, 2)
+    lap = np.vstack([xi, xi[:1]])
+    chords = np.linalg.norm(np.diff(lap, axis=0), axis=1)
+    step = np.median(chords)
+    # equal arc length between samples: chords equal it on straights, are shorter only
+    # where a sample interval straddles a sharp corner (at worst by 1/sqrt(2))
+    assert np.all(chords <= step * (1 + 1e-9))
+    assert np.all(chords >= step / np.sqrt(2) - 1e-12)
+    assert np.mean(np.isclose(chords, step, rtol=1e-6)) > 0.85
+    assert 0.01 < np.ptp(xi, axis=0).max() < 0.02  # one to two centimetres
+    lo, hi = (np.asarray(b) for b in stage.WORKSPACE)
+    assert np.all((xi > lo) & (xi < hi))
+
+
+def test_letter_r_corners_make_the_limits_bind():
+    problem = stage.problem()
+    assert problem.n_samples == 314 and problem.dt == 1 / 400
+    acc = np.abs(np.asarray(problem.difference(problem.target, 2))).max()
+    jerk = np.abs(np.asarray(problem.difference(problem.target, 3))).max()
+    assert acc > float(problem.a_max) and jerk > float(problem.j_max)
+    with pytest.raises(ValueError, match="n"):
+        stage.letter_r(3)
+
+
+def test_simulator_shapes_determinism_and_error_scale(plant):
+    xi = stage.letter_r()
+    y1, y2 = plant(xi), plant(xi)
+    assert y1.shape == (314, 2)
+    np.testing.assert_array_equal(y1, y2)
+    err = np.linalg.norm(np.asarray(y1 - xi), axis=1)
+    # tracking the letter at its speed: tens to hundreds of micrometres
+    assert 20e-6 < np.sqrt(np.mean(err**2)) < 500e-6
+
+
+def test_simulator_tracks_small_slow_moves_well(plant):
+    t = np.arange(800) * stage.DT
+    u = jnp.asarray(np.stack([1e-3 * np.sin(np.pi * t), 1e-3 * (np.cos(np.pi * t) - 1)], 1))
+    assert float(jnp.abs(plant(u) - u).max()) < 0.05e-3  # within 5% of the 1 mm amplitude
+    # held still (where cogging pulls), the integrator brings the tip back to the reference
+    rest = jnp.full((400, 2), 2e-3)
+    y = plant(rest)
+    assert float(jnp.abs(y - rest).max()) < 5e-6
+    assert float(jnp.abs(y[-50:] - rest[-50:]).max()) < 1e-8
+
+
+def test_simulator_is_mildly_nonlinear(plant):
+    t = np.arange(400) * stage.DT
+    circle = jnp.asarray(np.stack([np.sin(2 * np.pi * t), np.cos(2 * np.pi * t) - 1], 1))
+    # doubling a smooth motion does not exactly double its deviation from the reference
+    e1, e2 = (plant(a * circle) - a * circle for a in (1e-3, 2e-3))
+    ratio = float(jnp.linalg.norm(e2) / jnp.linalg.norm(e1))
+    assert 1.2 < ratio < 2.8 and abs(ratio - 2.0) > 0.02
+
+
+def test_simulator_jacobian_is_finite_and_matches_finite_differences():
+    plant = stage.simulator()
+    u = stage.letter_r(60)
+    F = jaxilc.model_jacobian(plant, u)
+    assert bool(jnp.all(jnp.isfinite(F)))
+    direction = jnp.asarray(np.random.default_rng(0).standard_normal(u.shape)) * 1e-4
+    h = 1e-5  # a 1 nm perturbation: the smooth friction is steep near zero velocity
+    fd = (plant(u + h * direction) - plant(u - h * direction)) / (2 * h)
+    np.testing.assert_allclose(F @ direction.ravel(), fd.ravel(), rtol=1e-5, atol=1e-5 * float(jnp.abs(fd).max()))
+
+
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        (dict(mass=(-1.0, 2.0)), "params.mass"),
+        (dict(kv=(1e6, 1e6)), "unstable"),
+        (dict(coulomb=(-0.1, 0.0)), "params.coulomb"),
+        (dict(stiction=(1.0, 1.0)), "stiction"),
+        (dict(substeps=0), "substeps"),
+        (dict(mode_frequency=(1e6, 1e6)), "mode_frequency"),
+        (dict(kp=(1.0, 2.0, 3.0)), "params.kp"),
+        (dict(ki=(np.nan, 1.0)), "params.ki"),
+    ],
+)
+def test_simulator_rejects_unphysical_parameters(change, match):
+    with pytest.raises(ValueError, match=match):
+        stage.simulator(stage.StageParams()._replace(**change))
