@@ -1,0 +1,55 @@
+"""Reusable model pieces: the lifted linear fit; the stage's identification data."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxilc.models import LiftedLinear, fit_lifted_linear
+from jaxilc.stage._data import max_acceleration, random_references, splits
+
+
+def test_lifted_fit_recovers_a_known_causal_linear_system():
+    rng = np.random.default_rng(0)
+    N, lags = 30, 6
+    H = rng.standard_normal((lags, 2, 2)) * np.exp(-np.arange(lags))[:, None, None]
+    c = np.array([1e-3, -2e-3])
+
+    def truth(u):  # direct convolution, rest at u(0) before the start
+        padded = np.concatenate([np.repeat(u[:1], lags - 1, 0), u])
+        return c + sum(padded[lags - 1 - l : lags - 1 - l + N] @ H[l].T for l in range(lags))
+
+    u = rng.standard_normal((12, N, 2))
+    y = np.stack([truth(x) for x in u])
+    model = fit_lifted_linear(u, y, lags=lags)
+    assert isinstance(model, LiftedLinear) and model.G.shape == (2 * N, 2 * N)
+    u_new = rng.standard_normal((N, 2))
+    np.testing.assert_allclose(model(jnp.asarray(u_new)), truth(u_new), rtol=1e-8, atol=1e-10)
+    G = np.asarray(model.G).reshape(N, 2, N, 2).transpose(0, 2, 1, 3)  # (i, j, out, in)
+    assert np.all(G[np.triu_indices(N, 1)] == 0)  # causal: block lower-triangular
+
+
+def test_lifted_fit_rejects_bad_data():
+    with pytest.raises(ValueError, match="u"):
+        fit_lifted_linear(np.zeros((3, 10)), np.zeros((3, 10, 2)))
+    with pytest.raises(ValueError, match="same trials"):
+        fit_lifted_linear(np.zeros((3, 10, 2)), np.zeros((2, 10, 2)))
+    with pytest.raises(ValueError, match="lags"):
+        fit_lifted_linear(np.zeros((3, 10, 2)), np.zeros((3, 10, 2)), lags=11)
+
+
+def test_random_references_are_seeded_band_limited_and_within_limits():
+    a = random_references(jax.random.key(1), 8)
+    b = random_references(jax.random.key(1), 8)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (8, 314, 2)
+    assert np.all(max_acceleration(a) <= 3.0 + 1e-9)
+    assert np.all(np.abs(np.asarray(a)) < 0.01)
+    np.testing.assert_allclose(a[:, 1], a[:, 0], atol=1e-6)  # starts (nearly) at rest
+
+
+def test_splits_are_disjoint_and_reproducible():
+    one = splits(0, sizes=(3, 2, 2), n=50)
+    two = splits(0, sizes=(3, 2, 2), n=50)
+    np.testing.assert_array_equal(one["test"].y, two["test"].y)
+    assert not np.allclose(one["train"].u[0], one["test"].u[0])
