@@ -44,8 +44,8 @@ def random_references(key, count: int, n: int = 314, *, a_max: float = 3.0, f_ma
     target_acc = a_max * jax.random.uniform(k_s, (count,), minval=0.2, maxval=1.0)
     shape = shape * (target_acc / acc)[:, None, None]
     span = jnp.max(jnp.abs(shape), axis=(1, 2))
-    shape = shape * jnp.minimum(1.0, 0.45 * WORKSPACE_HALF / span)[:, None, None]
-    start = jax.random.uniform(k_c, (count, 1, 2), minval=-0.45, maxval=0.45) * WORKSPACE_HALF
+    shape = shape * jnp.minimum(1.0, 0.6 * WORKSPACE_HALF / span)[:, None, None]
+    start = jax.random.uniform(k_c, (count, 1, 2), minval=-0.3, maxval=0.3) * WORKSPACE_HALF
     return start + shape
 
 
