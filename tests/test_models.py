@@ -53,3 +53,39 @@ def test_splits_are_disjoint_and_reproducible():
     two = splits(0, sizes=(3, 2, 2), n=50)
     np.testing.assert_array_equal(one["test"].y, two["test"].y)
     assert not np.allclose(one["train"].u[0], one["test"].u[0])
+
+
+def test_windowed_mlp_sees_exactly_its_window():
+    from flax import nnx
+
+    from jaxilc.models import WindowedMLP, as_plant
+
+    model = WindowedMLP(8, rngs=nnx.Rngs(0), hidden=(16,))
+    plant = as_plant(model)
+    u = jnp.asarray(np.random.default_rng(0).standard_normal((40, 2))) * 1e-3
+    y = plant(u)
+    assert y.shape == (40, 2)
+    bumped = u.at[10].add(1e-3)
+    dy = np.abs(np.asarray(plant(bumped) - y)).max(axis=1)
+    assert np.all(dy[:10] == 0)  # causal
+    assert np.all(dy[10:18] > 0)  # seen while inside the 8-sample window
+    assert np.all(dy[18:] == 0)  # older than the window: no effect
+    F = jax.jacfwd(plant)(u)
+    assert bool(jnp.all(jnp.isfinite(F)))
+
+
+def test_tiny_training_run_reduces_the_loss():
+    from flax import nnx
+
+    from jaxilc.models import WindowedMLP, as_plant, fit
+
+    rng = np.random.default_rng(1)
+    u = jnp.asarray(rng.standard_normal((24, 30, 2))) * 1e-3
+    lag = jnp.concatenate([u[:, :1], u[:, :-1]], axis=1)
+    y = 0.7 * u + 0.3 * lag + 1e-4 * jnp.tanh(u / 1e-3)  # a small nonlinear causal system
+    model = WindowedMLP(4, rngs=nnx.Rngs(0), hidden=(16,), output_scale=1e-3)
+    before = float(jnp.mean((jax.vmap(as_plant(model))(u[16:]) - y[16:]) ** 2))
+    report = fit(model, (u[:16], y[:16]), (u[16:], y[16:]), epochs=150, learning_rate=1e-2, batch_size=8)
+    after = float(jnp.mean((jax.vmap(as_plant(model))(u[16:]) - y[16:]) ** 2))
+    assert after < 0.2 * before
+    np.testing.assert_allclose(after, report.validation[report.best_epoch], rtol=1e-9)
