@@ -1,7 +1,8 @@
 """The precision-motion-stage case study: simulator, letter-'r' target, the paper's problem.
 
-Work in progress (see the issue "The precision-motion-stage case study"): the models
-LM/NL1/NL2, the data generator and the initial inputs are not here yet.
+Work in progress (the issue "The precision-motion-stage case study"): identification
+data are in ``jaxilc.stage._data``; the trained LM/NL1/NL2, ``load_model`` and the
+initial inputs are not here yet.
 """
 
 from jaxilc.stage._simulator import DT as DT
