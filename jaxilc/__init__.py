@@ -24,5 +24,9 @@ from jaxilc._schedules import power_decay as power_decay  # noqa: E402
 from jaxilc._solver import QPSolver as QPSolver  # noqa: E402
 from jaxilc._solver import Status as Status  # noqa: E402
 from jaxilc._solver import solve_qp as solve_qp  # noqa: E402
+from jaxilc._study import NOISE_STD as NOISE_STD  # noqa: E402
+from jaxilc._study import RMSSummary as RMSSummary  # noqa: E402
+from jaxilc._study import StudyResult as StudyResult  # noqa: E402
+from jaxilc._study import study as study  # noqa: E402
 
 __version__ = "0.1.0"

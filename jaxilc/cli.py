@@ -19,6 +19,61 @@ def _nonnegative_float(text: str) -> float:
     return value
 
 
+def _exponent(text: str) -> float:
+    value = float(text)
+    if not 0 < value <= 1:
+        raise argparse.ArgumentTypeError(f"must lie in (0, 1], got {text}")
+    return value
+
+
+def _add_reproduce(sub) -> None:
+    from jaxilc.reproduce import FULL, QUICK, TRUTHS
+
+    p = sub.add_parser(
+        "reproduce",
+        help="run the paper's study on the precision-stage case study; write figures and results.json",
+        description="Run the paper's study (NL2 or the stage simulator as the machine, LM or NL1 "
+        "derivatives) and write one PNG per paper figure and results.json to --out.",
+    )
+    p.add_argument("--out", required=True, help="folder for the figures and results.json")
+    p.add_argument("--quick", action="store_true",
+                   help=f"small run ({QUICK.realizations} realizations, {QUICK.iterations} iterations, "
+                   f"c grid {list(QUICK.c_grid)}; about 3 minutes on 2 cores)")
+    p.add_argument("--realizations", type=_positive_int, default=None,
+                   help=f"noise realizations per study (default {FULL.realizations}, --quick {QUICK.realizations})")
+    p.add_argument("--iterations", type=_positive_int, default=None,
+                   help=f"ILC iterations per run (default {FULL.iterations}, --quick {QUICK.iterations})")
+    p.add_argument("--truth", choices=TRUTHS, default="nl2",
+                   help="the machine: the NL2 model as in the paper (default) or the physics simulator 'stage'")
+    p.add_argument("--noise-std", type=_nonnegative_float, default=FULL.noise_std,
+                   help=f"measurement noise std per sample and axis, metres (default {FULL.noise_std:g})")
+    p.add_argument("--c", type=_exponent, default=FULL.c,
+                   help=f"step-size exponent of the comparison studies, eta_k = eta0 k^-c (default {FULL.c})")
+    p.add_argument("--c-grid", type=_exponent, nargs="+", default=None,
+                   help="exponents of the rms-vs-c figure (default 0.1 0.2 ... 1.0, --quick 0.2 0.5 0.9)")
+    p.add_argument("--seed", type=int, default=FULL.seed, help=f"noise seed (default {FULL.seed})")
+    p.add_argument("--force", action="store_true", help="overwrite results already in --out")
+
+
+def _reproduce(args, parser) -> None:
+    from pathlib import Path
+
+    from jaxilc import reproduce as rep
+
+    base = rep.QUICK if args.quick else rep.FULL
+    settings = base._replace(
+        realizations=args.realizations or base.realizations, iterations=args.iterations or base.iterations,
+        truth=args.truth, noise_std=args.noise_std, c=args.c, seed=args.seed,
+        c_grid=tuple(args.c_grid) if args.c_grid else base.c_grid)
+    try:
+        rep.check_settings(settings)
+        rep.check_out(Path(args.out), args.force)
+    except (ValueError, FileExistsError) as err:
+        parser.error(str(err))
+    rep.print_summary(rep.reproduce(args.out, settings, force=args.force))
+    print(f"figures and results.json in {args.out}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="jaxilc", description="SQP-based iterative learning control in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -26,11 +81,25 @@ def main(argv: list[str] | None = None) -> None:
     demo.add_argument("--iterations", type=_positive_int, default=10, help="ILC iterations (default 10)")
     demo.add_argument("--noise-std", type=_nonnegative_float, default=1e-6, help="measurement noise std in metres (default 1e-6)")
     demo.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    import jaxilc.stage.train as train_module
+
+    train = sub.add_parser("train", help="regenerate the case study's LM/NL1/NL2 weights from scratch (minutes)")
+    train_module.add_arguments(train)
+    sub.add_parser("sigma", help="print the prediction-error table of LM, NL1, NL2 against the stage simulator")
+    _add_reproduce(sub)
     args = parser.parse_args(argv)
     if args.command == "demo":
         from jaxilc import demo as demo_module
 
         demo_module.main(args.iterations, args.noise_std, args.seed)
+    elif args.command == "train":
+        train_module.run(args)
+    elif args.command == "sigma":
+        from jaxilc.stage import sigma_table
+
+        train_module.print_sigma_table(sigma_table())
+    elif args.command == "reproduce":
+        _reproduce(args, parser)
 
 
 if __name__ == "__main__":

@@ -22,11 +22,17 @@ def test_lifted_fit_recovers_a_known_causal_linear_system():
     u = rng.standard_normal((12, N, 2))
     y = np.stack([truth(x) for x in u])
     model = fit_lifted_linear(u, y, lags=lags)
-    assert isinstance(model, LiftedLinear) and model.G.shape == (2 * N, 2 * N)
+    assert isinstance(model, LiftedLinear) and model.H.shape == (lags, 2, 2)
     u_new = rng.standard_normal((N, 2))
     np.testing.assert_allclose(model(jnp.asarray(u_new)), truth(u_new), rtol=1e-8, atol=1e-10)
-    G = np.asarray(model.G).reshape(N, 2, N, 2).transpose(0, 2, 1, 3)  # (i, j, out, in)
-    assert np.all(G[np.triu_indices(N, 1)] == 0)  # causal: block lower-triangular
+    G = model.matrix(N)
+    assert G.shape == (2 * N, 2 * N)
+    np.testing.assert_allclose(G @ u_new.ravel() + np.tile(c, N), truth(u_new).ravel(), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(jax.jacfwd(model)(jnp.asarray(u_new)).reshape(2 * N, 2 * N), G, atol=1e-12)
+    blocks = np.asarray(G).reshape(N, 2, N, 2).transpose(0, 2, 1, 3)  # (i, j, out, in)
+    assert np.all(blocks[np.triu_indices(N, 1)] == 0)  # causal: block lower-triangular
+    longer = rng.standard_normal((2 * N, 2))  # the model runs on trials of any length
+    np.testing.assert_allclose(model(jnp.asarray(longer))[:N], truth(longer[:N]), rtol=1e-8, atol=1e-10)
 
 
 def test_lifted_fit_rejects_bad_data():
@@ -84,8 +90,31 @@ def test_tiny_training_run_reduces_the_loss():
     lag = jnp.concatenate([u[:, :1], u[:, :-1]], axis=1)
     y = 0.7 * u + 0.3 * lag + 1e-4 * jnp.tanh(u / 1e-3)  # a small nonlinear causal system
     model = WindowedMLP(4, rngs=nnx.Rngs(0), hidden=(16,), output_scale=1e-3)
-    before = float(jnp.mean((jax.vmap(as_plant(model))(u[16:]) - y[16:]) ** 2))
-    report = fit(model, (u[:16], y[:16]), (u[16:], y[16:]), epochs=150, learning_rate=1e-2, batch_size=8)
-    after = float(jnp.mean((jax.vmap(as_plant(model))(u[16:]) - y[16:]) ** 2))
+
+    def base(x):
+        return x  # a residual on top of the input
+
+    before = float(jnp.mean((jax.vmap(as_plant(model, base))(u[16:]) - y[16:]) ** 2))
+    report = fit(model, (u[:16], y[:16]), (u[16:], y[16:]), base=base, epochs=150, learning_rate=1e-2, batch_size=8)
+    after = float(jnp.mean((jax.vmap(as_plant(model, base))(u[16:]) - y[16:]) ** 2))
     assert after < 0.2 * before
     np.testing.assert_allclose(after, report.validation[report.best_epoch], rtol=1e-9)
+
+
+def test_windowed_jacobian_equals_jacfwd_with_and_without_a_base():
+    from flax import nnx
+
+    from jaxilc.models import WindowedMLP, as_plant, windowed_jacobian
+
+    rng = np.random.default_rng(3)
+    model = WindowedMLP(6, rngs=nnx.Rngs(1), hidden=(12, 12))
+    H = jnp.asarray(rng.standard_normal((5, 2, 2)))
+    base = LiftedLinear(H, jnp.array([1e-4, -1e-4]))
+    u = jnp.asarray(rng.standard_normal((20, 2))) * 2e-3
+    for b in (None, base):
+        plant = as_plant(model, b)
+        expected = jax.jacfwd(plant)(u).reshape(40, 40)
+        np.testing.assert_allclose(windowed_jacobian(model, b)(u), expected, rtol=1e-10, atol=1e-14)
+    short = u[:4]  # shorter than the window: every lag folds onto u(0)
+    np.testing.assert_allclose(windowed_jacobian(model)(short), jax.jacfwd(as_plant(model))(short).reshape(8, 8),
+                               rtol=1e-10, atol=1e-14)

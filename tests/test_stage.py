@@ -47,27 +47,38 @@ def test_simulator_shapes_determinism_and_error_scale(plant):
     np.testing.assert_array_equal(y1, y2)
     err = np.linalg.norm(np.asarray(y1 - xi), axis=1)
     # tracking the letter at its speed: tens to hundreds of micrometres
-    assert 20e-6 < np.sqrt(np.mean(err**2)) < 500e-6
+    assert 20e-6 < np.sqrt(np.mean(err**2)) < 1e-3
 
 
 def test_simulator_tracks_small_slow_moves_well(plant):
     t = np.arange(800) * stage.DT
-    u = jnp.asarray(np.stack([1e-3 * np.sin(np.pi * t), 1e-3 * (np.cos(np.pi * t) - 1)], 1))
+    u = jnp.asarray(np.stack([1e-3 * np.sin(np.pi * t), 1e-3 * np.cos(np.pi * t)], 1))  # about the centre
     assert float(jnp.abs(plant(u) - u).max()) < 0.05e-3  # within 5% of the 1 mm amplitude
-    # held still (where cogging pulls), the integrator brings the tip back to the reference
+
+
+def test_simulator_at_rest_shows_exactly_the_guideway_bow(plant):
+    # held still (where cogging pulls), the integrator brings the carriages to the
+    # reference; the tool tip is then off by the bow of the guideways alone
+    p = stage.StageParams()
     rest = jnp.full((400, 2), 2e-3)
+    bow = jnp.asarray(0.5 * np.array([p.bow[1], p.bow[0]]) * 2e-3**2)[None, :]
     y = plant(rest)
-    assert float(jnp.abs(y - rest).max()) < 5e-6
-    assert float(jnp.abs(y[-50:] - rest[-50:]).max()) < 1e-8
+    assert float(jnp.abs(y - rest - bow).max()) < 5e-6
+    np.testing.assert_allclose(y[-50:] - rest[-50:], np.broadcast_to(bow, (50, 2)), rtol=0, atol=1e-8)
+    flat = jax.jit(stage.simulator(p._replace(bow=(0.0, 0.0))))
+    assert float(jnp.abs(flat(rest)[-50:] - rest[-50:]).max()) < 1e-8
 
 
-def test_simulator_is_mildly_nonlinear(plant):
+def test_simulator_is_nonlinear_but_smooth(plant):
     t = np.arange(400) * stage.DT
     circle = jnp.asarray(np.stack([np.sin(2 * np.pi * t), np.cos(2 * np.pi * t) - 1], 1))
-    # doubling a smooth motion does not exactly double its deviation from the reference
+    # doubling a smooth motion does not double its deviation from the reference ...
     e1, e2 = (plant(a * circle) - a * circle for a in (1e-3, 2e-3))
     ratio = float(jnp.linalg.norm(e2) / jnp.linalg.norm(e1))
-    assert 1.2 < ratio < 2.8 and abs(ratio - 2.0) > 0.02
+    assert abs(ratio - 2.0) > 0.1
+    # ... but a tiny change of the motion changes the output smoothly (no jumps)
+    e3 = plant(1.001e-3 * circle) - 1.001e-3 * circle
+    assert float(jnp.abs(e3 - e1).max()) < 0.01 * float(jnp.abs(e1).max())
 
 
 def test_simulator_jacobian_is_finite_and_matches_finite_differences():

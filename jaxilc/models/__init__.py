@@ -8,3 +8,4 @@ from jaxilc.models._windowed import WindowedMLP as WindowedMLP
 from jaxilc.models._windowed import as_plant as as_plant
 from jaxilc.models._windowed import fit as fit
 from jaxilc.models._windowed import history_windows as history_windows
+from jaxilc.models._windowed import windowed_jacobian as windowed_jacobian

@@ -1,4 +1,4 @@
-r"""Lifted linear models ``y = G u + c`` from a causal, time-invariant impulse response.
+r"""Linear models from a causal, time-invariant impulse response, and their lifted form.
 
 .. math::
 
@@ -20,23 +20,39 @@ import numpy as np
 from jaxilc._checks import as_array
 
 
-class LiftedLinear(NamedTuple):
-    """``y = G u + c``: ``G`` ``(N·m, N·m_u)``, ``c`` ``(m,)``; call it like a plant."""
+def _lagged(u, lags: int):
+    """``[u(t), u(t-1), …, u(t-L+1)]`` per sample, ``(..., N, L, m_u)``, ``u(t<0) = u(0)``."""
+    xp = jnp if isinstance(u, jax.Array) else np
+    N = u.shape[-2]
+    first = xp.repeat(u[..., :1, :], lags - 1, axis=-2)
+    padded = xp.concatenate([first, u], axis=-2)
+    idx = np.arange(N)[:, None] + (lags - 1) - np.arange(lags)[None, :]
+    return padded[..., idx, :]
 
-    G: jax.Array
+
+class LiftedLinear(NamedTuple):
+    """``y(t) = c + Σ_l H_l u(t-l)``: ``H`` ``(L, m, m_u)``, ``c`` ``(m,)``.
+
+    Call it like a plant on a trajectory ``u (N, m_u)`` of any length; :meth:`matrix` gives
+    the lifted ``G`` for ``N`` samples.
+    """
+
+    H: jax.Array
     c: jax.Array
 
     def __call__(self, u: jax.Array) -> jax.Array:
-        N = u.shape[0]
-        return (self.G @ u.ravel()).reshape(N, -1) + self.c[None, :]
+        return jnp.einsum("nlj,lij->ni", _lagged(jnp.asarray(u), self.H.shape[0]), self.H) + self.c[None, :]
 
-
-def _lagged(u: np.ndarray, lags: int) -> np.ndarray:
-    """Regressors ``[u(t), u(t-1), …, u(t-L+1)]`` per sample, ``(count·N, L·m_u)``."""
-    count, N, m_u = u.shape
-    padded = np.concatenate([np.repeat(u[:, :1], lags - 1, axis=1), u], axis=1)
-    cols = [padded[:, lags - 1 - l : lags - 1 - l + N] for l in range(lags)]
-    return np.concatenate(cols, axis=2).reshape(count * N, lags * m_u)
+    def matrix(self, N: int) -> jax.Array:
+        """The lifted ``G`` ``(N·m, N·m_u)`` of a trial of ``N`` samples."""
+        H = np.asarray(self.H)
+        L, m, m_u = H.shape
+        G = np.zeros((N, m, N, m_u))
+        for i in range(N):
+            for l in range(min(L, i + 1)):
+                G[i, :, i - l] = H[l]
+            G[i, :, 0] += H[i + 1 : L].sum(axis=0)  # inputs before the start, held at u(0)
+        return jnp.asarray(G.reshape(N * m, N * m_u))
 
 
 def fit_lifted_linear(u, y, lags: int | None = None, ridge: float = 1e-12) -> LiftedLinear:
@@ -52,14 +68,9 @@ def fit_lifted_linear(u, y, lags: int | None = None, ridge: float = 1e-12) -> Li
     lags = N if lags is None else int(lags)
     if not 1 <= lags <= N:
         raise ValueError(f"lags must be between 1 and N = {N}, got {lags}")
-    Phi = np.concatenate([_lagged(u, lags), np.ones((count * N, 1))], axis=1)
+    Phi = np.concatenate([_lagged(u, lags).reshape(count * N, lags * m_u), np.ones((count * N, 1))], axis=1)
     A = Phi.T @ Phi
     A[np.diag_indices_from(A)] += ridge * np.trace(A) / A.shape[0]
     theta = np.linalg.solve(A, Phi.T @ y.reshape(count * N, m))
     H = theta[:-1].reshape(lags, m_u, m).transpose(0, 2, 1)  # H[l] is (m, m_u)
-    G = np.zeros((N, m, N, m_u))
-    for i in range(N):
-        for l in range(min(lags, i + 1)):
-            G[i, :, i - l] = H[l]
-        G[i, :, 0] += H[i + 1 : lags].sum(axis=0)  # inputs before the start, held at u(0)
-    return LiftedLinear(jnp.asarray(G.reshape(N * m, N * m_u)), jnp.asarray(theta[-1]))
+    return LiftedLinear(jnp.asarray(H), jnp.asarray(theta[-1]))

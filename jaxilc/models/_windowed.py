@@ -1,14 +1,15 @@
 r"""A windowed-history MLP (Flax NNX) as a plant model, and its optax training loop.
 
-The output at sample ``t`` sees the last ``window`` inputs, relative to the current one,
-plus the current input itself (for position-dependent effects):
+The MLP's output at sample ``t`` sees the last ``window`` inputs, relative to the current
+one, plus the current input itself (for position-dependent effects), and is added to an
+optional ``base`` model (e.g. the input itself, or a linear model):
 
 .. math::
 
-    y(t) = u(t) + \mathrm{MLP}\big(u(t) - u(t-1), \dots, u(t) - u(t-W+1),\; u(t)\big)
+    y(t) = \mathrm{base}(u)(t) + \mathrm{MLP}\big(u(t) - u(t-1), \dots, u(t) - u(t-W+1),\; u(t)\big)
 
-(a residual on top of the input; ``u(t < 0) = u(0)``, the system at rest before the trial),
-LeakyReLU hidden layers. An input change older than ``window`` samples cannot move the output.
+(``u(t < 0) = u(0)``, the system at rest before the trial), LeakyReLU hidden layers. An
+input change older than ``window`` samples cannot move the MLP's term.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import tqdm
 from flax import nnx
 
 from jaxilc._checks import as_array
@@ -41,8 +43,9 @@ class WindowedMLP(nnx.Module):
         window: samples of history (e.g. 80 = 200 ms at 400 Hz).
         n_inputs, n_outputs: axes of ``u`` and ``y``.
         hidden: widths of the hidden layers.
-        input_scale, output_scale: fixed feature/residual scales (metres per unit), so the
-            network works on numbers of order one.
+        input_scale, output_scale: feature/residual scales (metres per unit), so the
+            network works on numbers of order one; :func:`fit` replaces the feature scale
+            by each feature's mean and standard deviation over the training data.
         rngs: ``nnx.Rngs`` for the initial weights.
     """
 
@@ -54,20 +57,67 @@ class WindowedMLP(nnx.Module):
         self.input_scale = input_scale
         self.output_scale = output_scale
         sizes = [(window - 1) * n_inputs + n_inputs, *hidden, n_outputs]
+        self.feature_mean = nnx.Variable(jnp.zeros(sizes[0]))
+        self.feature_scale = nnx.Variable(jnp.full(sizes[0], input_scale))
         self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs, param_dtype=jnp.float64)
                                 for a, b in zip(sizes[:-1], sizes[1:])])
 
     def __call__(self, u: jax.Array) -> jax.Array:
-        x = history_windows(u, self.window) / self.input_scale
+        return self.head(history_windows(u, self.window))
+
+    def head(self, features: jax.Array) -> jax.Array:
+        """The MLP on features from :func:`history_windows` (one sample or a batch)."""
+        lead = (1,) * (features.ndim - 1)
+        x = (features - self.feature_mean[...].reshape(*lead, -1)) / self.feature_scale[...].reshape(*lead, -1)
         for layer in self.layers[:-1]:
             x = nnx.leaky_relu(layer(x))
-        return u + self.output_scale * self.layers[-1](x)
+        return self.output_scale * self.layers[-1](x)
 
 
-def as_plant(model: nnx.Module) -> Callable[[jax.Array], jax.Array]:
-    """A pure function ``u -> y`` from an NNX module (its state captured as a pytree)."""
+def _with_base(fn, base):
+    return fn if base is None else (lambda u: base(u) + fn(u))
+
+
+def as_plant(model: nnx.Module, base: Callable[[jax.Array], jax.Array] | None = None):
+    """A pure function ``u -> base(u) + model(u)`` (``base`` absent: ``model(u)``) from an
+    NNX module, its state captured as a pytree: ``jaxilc.SQPILC(problem, as_plant(m))``."""
     graphdef, state = nnx.split(model)
-    return lambda u: nnx.merge(graphdef, state)(u)
+    return _with_base(lambda u: nnx.merge(graphdef, state)(u), base)
+
+
+def windowed_jacobian(model: WindowedMLP, base: Callable[[jax.Array], jax.Array] | None = None):
+    r"""The exact Jacobian of ``as_plant(model, base)`` as a function ``u -> F``
+    ``(N·m, N·m_u)``, built from the MLP's per-sample derivatives with respect to its own
+    window instead of ``N·m_u`` forward passes over the whole trajectory:
+
+    .. math::
+
+        \frac{\partial y(t)}{\partial u(t)} = A_0(t) + \sum_{l \ge 1} A_l(t), \qquad
+        \frac{\partial y(t)}{\partial u(\max(t - l, 0))} \mathrel{-}= A_l(t)
+
+    with :math:`A_l(t)` the derivative of the MLP's output at ``t`` by its feature
+    :math:`u(t) - u(t - l)` (:math:`A_0`: by :math:`u(t)`). Pass it to
+    :class:`jaxilc.SQPILC` as ``jacobian=``. ``base`` is differentiated with ``jax.jacfwd``.
+    """
+    graphdef, state = nnx.split(model)
+    W = model.window
+
+    def jacobian(u):
+        N, m_u = u.shape
+        mlp = nnx.merge(graphdef, state)
+        A = jax.vmap(jax.jacrev(mlp.head))(history_windows(u, W))  # (N, m, W * m_u)
+        m = A.shape[1]
+        A_lag = A[:, :, : (W - 1) * m_u].reshape(N, m, W - 1, m_u).transpose(0, 2, 1, 3)
+        A_now = A[:, :, (W - 1) * m_u :] + A_lag.sum(axis=1)
+        rows = jnp.arange(N)
+        cols = jnp.maximum(rows[:, None] - jnp.arange(1, W)[None, :], 0)
+        J = jnp.zeros((N, N, m, m_u), A.dtype).at[rows[:, None], cols].add(-A_lag)
+        J = J.at[rows, rows].add(A_now).transpose(0, 2, 1, 3).reshape(N * m, N * m_u)
+        if base is not None:
+            J = J + jax.jacfwd(base)(u).reshape(N * m, N * m_u)
+        return J
+
+    return jacobian
 
 
 class FitReport(NamedTuple):
@@ -78,13 +128,24 @@ class FitReport(NamedTuple):
     best_epoch: int
 
 
-def fit(model: nnx.Module, train, validation, *, epochs: int = 200, learning_rate: float = 1e-3,
-        batch_size: int = 16, patience: int = 20, seed: int = 0, progress: bool = False):
-    """Train ``model`` (in place) on ``train = (u, y)`` with Adam on the mean squared error,
-    keeping the parameters of the best validation epoch (early stopping after ``patience``
-    epochs without improvement). Returns a :class:`FitReport`."""
+def fit(model: nnx.Module, train, validation, *, base=None, epochs: int = 200,
+        learning_rate: float = 1e-3, batch_size: int = 16, patience: int = 20, seed: int = 0,
+        normalize: bool = True, progress: bool = False):
+    """Train ``model`` (in place) so that ``as_plant(model, base)`` fits ``train = (u, y)``:
+    Adam on the mean squared error, keeping the parameters of the best validation epoch
+    (early stopping after ``patience`` epochs without improvement). With ``normalize`` a
+    :class:`WindowedMLP`'s features are first standardised over the training inputs.
+    ``learning_rate`` is a
+    number or an optax schedule; ``progress`` shows a progress bar. Returns a
+    :class:`FitReport`."""
     u_tr, y_tr = (as_array(a, f"train[{i}]", ndim=3) for i, a in enumerate(train))
     u_va, y_va = (as_array(a, f"validation[{i}]", ndim=3) for i, a in enumerate(validation))
+    if normalize and isinstance(model, WindowedMLP):
+        feats = jax.vmap(lambda x: history_windows(x, model.window))(u_tr).reshape(-1, model.feature_mean.shape[0])
+        model.feature_mean[...] = jnp.mean(feats, axis=0)
+        model.feature_scale[...] = jnp.maximum(jnp.std(feats, axis=0), 1e-9)
+    if base is not None:  # fixed: fit the MLP to what the base leaves over
+        y_tr, y_va = y_tr - jax.vmap(base)(u_tr), y_va - jax.vmap(base)(u_va)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
     def loss(p, u, y):
@@ -104,7 +165,8 @@ def fit(model: nnx.Module, train, validation, *, epochs: int = 200, learning_rat
     rng = np.random.default_rng(seed)
     best, best_params, best_epoch, history = np.inf, params, 0, ([], [])
     count = u_tr.shape[0]
-    for epoch in range(epochs):
+    bar = tqdm.trange(epochs, desc="  training", unit="epoch", disable=not progress, leave=True)
+    for epoch in bar:
         order = rng.permutation(count)
         losses = []
         for start in range(0, count, batch_size):
@@ -116,12 +178,9 @@ def fit(model: nnx.Module, train, validation, *, epochs: int = 200, learning_rat
         history[1].append(v)
         if v < best:
             best, best_params, best_epoch = v, params, epoch
-        if progress:
-            print(f"\r  epoch {epoch + 1}/{epochs}  train {np.sqrt(history[0][-1]) * 1e6:8.2f} um"
-                  f"  validation {np.sqrt(v) * 1e6:8.2f} um", end="", flush=True)
+        bar.set_postfix_str(f"train {np.sqrt(history[0][-1]) * 1e6:.2f} um, validation {np.sqrt(v) * 1e6:.2f} um")
         if epoch - best_epoch >= patience:
             break
-    if progress:
-        print()
+    bar.close()
     nnx.update(model, best_params)
     return FitReport(np.array(history[0]), np.array(history[1]), best_epoch)

@@ -1,10 +1,20 @@
-"""The precision-motion-stage case study: simulator, letter-'r' target, the paper's problem.
+"""The precision-motion-stage case study: simulator, letter-'r' target, the paper's problem,
+the trained models LM/NL1/NL2 and the three initial inputs.
 
-Work in progress (the issue "The precision-motion-stage case study"): identification
-data are in ``jaxilc.stage._data``; the trained LM/NL1/NL2, ``load_model`` and the
-initial inputs are not here yet.
+>>> import jaxilc.stage as stage
+>>> truth, model = stage.load_model("nl2"), stage.load_model("lm")
+>>> u0 = stage.initial_input("constant_velocity")
 """
 
+from jaxilc.stage._inputs import INITIAL_INPUTS as INITIAL_INPUTS
+from jaxilc.stage._inputs import initial_input as initial_input
+from jaxilc.stage._models import MODELS as MODELS
+from jaxilc.stage._models import TrainingSettings as TrainingSettings
+from jaxilc.stage._models import load_jacobian as load_jacobian
+from jaxilc.stage._models import load_mlp as load_mlp
+from jaxilc.stage._models import load_model as load_model
+from jaxilc.stage._models import sigma_table as sigma_table
+from jaxilc.stage._models import train_models as train_models
 from jaxilc.stage._simulator import DT as DT
 from jaxilc.stage._simulator import StageParams as StageParams
 from jaxilc.stage._simulator import simulator as simulator

@@ -24,7 +24,7 @@ def random_references(key, count: int, n: int = 314, *, a_max: float = 3.0, f_ma
     """``count`` random references ``(count, n, 2)``: sums of sinusoids below ``f_max`` Hz with
     random amplitudes and phases, starting at rest (a half-cosine ramp over the first 0.1 s),
     scaled so that the largest acceleration :math:`|\\partial^2 u|` is a random fraction of
-    ``a_max`` (in [0.2, 1]) and the path stays inside the workspace."""
+    ``a_max`` (in [0.2, 1]), placed anywhere inside 95 % of the workspace."""
     if isinstance(count, bool) or not isinstance(count, int) or count < 1:
         raise ValueError(f"count must be a positive int, got {count!r}")
     if not a_max > 0 or not f_max > 0:
@@ -45,7 +45,10 @@ def random_references(key, count: int, n: int = 314, *, a_max: float = 3.0, f_ma
     shape = shape * (target_acc / acc)[:, None, None]
     span = jnp.max(jnp.abs(shape), axis=(1, 2))
     shape = shape * jnp.minimum(1.0, 0.6 * WORKSPACE_HALF / span)[:, None, None]
-    start = jax.random.uniform(k_c, (count, 1, 2), minval=-0.3, maxval=0.3) * WORKSPACE_HALF
+    # a start that keeps the whole path inside 95 % of the workspace, uniform where it can be
+    room = 0.95 * WORKSPACE_HALF
+    lo, hi = -room - jnp.min(shape, axis=1, keepdims=True), room - jnp.max(shape, axis=1, keepdims=True)
+    start = lo + (hi - lo) * jax.random.uniform(k_c, (count, 1, 2))
     return start + shape
 
 

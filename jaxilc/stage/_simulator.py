@@ -12,8 +12,15 @@ structural mode between drive and tool tip:
     \quad \mathrm{sat}(F) = F_{max}\tanh(F / F_{max}) \\
     m\,\ddot q &= F - b\,v - \big(F_c + (F_s - F_c)e^{-(v/v_{st})^2}\big)\tanh(v / v_\epsilon)
         - F_{cog}\sin(2\pi q / \lambda_{cog}) + \kappa\, m\, \ddot q_{other} \\
-    \ddot\delta &= -\omega_s^2 \delta - 2\zeta_s\omega_s\dot\delta - \ddot q,
-    \qquad y = q + \delta
+    \ddot\delta &= -\omega_s^2 \delta - 2\zeta_s\omega_s\dot\delta - \ddot q \\
+    y_x &= q_x + \delta_x + \tfrac12 \beta_y q_y^2 + \alpha_x\, q_y\, \ddot q_x, \qquad
+    y_y = q_y + \delta_y + \tfrac12 \beta_x q_x^2 + \alpha_y\, q_x\, \ddot q_y
+
+The last two terms of the output are the gantry's geometry: the bow :math:`\beta` of each
+guideway moves the tip across the other axis (straightness), and a drive force acting off
+the moving mass's centre yaws the beam in proportion to the other axis' position (an Abbe
+error, :math:`\alpha`). They make the stage clearly nonlinear at large moves while small
+moves near the centre stay almost linear.
 
 (:math:`\dot u` the backward difference of the reference), integrated with ``substeps``
 semi-implicit Euler steps inside each sample, the reference held constant over a sample.
@@ -51,12 +58,14 @@ class StageParams(NamedTuple):
     mode_frequency: tuple = (2 * np.pi * 110.0, 2 * np.pi * 140.0)  #: structural mode, rad/s
     mode_damping: tuple = (0.03, 0.04)  #: structural mode damping ratio
     coupling: tuple = (0.01, 0.02)  #: cross-axis acceleration coupling (x<-y, y<-x)
+    bow: tuple = (25.0, 20.0)  #: guideway curvature, 1/m: the x guide bends the tip in y, the y guide in x
+    abbe: tuple = (0.03, 0.02)  #: yaw (Abbe) error per position of the other axis and acceleration, s^2
     substeps: int = 10  #: integration steps per sample
 
 
 _POSITIVE = ("mass", "kp", "kv", "ki", "force_max", "stribeck_velocity", "smooth_velocity",
              "cogging_pitch", "mode_frequency", "mode_damping")
-_NONNEGATIVE = ("viscous", "coulomb", "stiction", "cogging")
+_NONNEGATIVE = ("viscous", "coulomb", "stiction", "cogging")  # bow and abbe may take either sign
 
 
 def _checked(params: StageParams | None) -> StageParams:
@@ -90,7 +99,7 @@ def _checked(params: StageParams | None) -> StageParams:
 
 
 def _substep(params: StageParams, state, u, u_dot):
-    q, v, integ, d, d_dot = state
+    q, v, integ, d, d_dot, _ = state
     p = params
     h = DT / p.substeps
     moving = p.mass + jnp.array([p.mass[1], 0.0])
@@ -106,16 +115,22 @@ def _substep(params: StageParams, state, u, u_dot):
     v_next = v + h * acc
     d_acc = -(p.mode_frequency**2) * d - 2 * p.mode_damping * p.mode_frequency * d_dot - acc
     d_dot_next = d_dot + h * d_acc
-    return (q + h * v_next, v_next, integ + h * err, d + h * d_dot_next, d_dot_next)
+    return (q + h * v_next, v_next, integ + h * err, d + h * d_dot_next, d_dot_next, acc)
+
+
+def _tool_tip(params: StageParams, state):
+    q, _, _, d, _, acc = state
+    other = q[::-1]
+    return q + d + 0.5 * params.bow[::-1] * other**2 + params.abbe * other * acc
 
 
 def _check_stable(params: StageParams) -> None:
     """The closed loop linearised at rest must be stable (spectral radius below one)."""
     zero = jnp.zeros(2)
-    state = (zero,) * 5
+    state = (zero,) * 6
 
     def flat_step(x):
-        s = tuple(x.reshape(5, 2))
+        s = tuple(x.reshape(6, 2))
         return jnp.stack(_substep(params, s, zero, zero)).ravel()
 
     J = np.asarray(jax.jacfwd(flat_step)(jnp.stack(state).ravel()))
@@ -125,6 +140,20 @@ def _check_stable(params: StageParams) -> None:
             f"params give an unstable closed loop (spectral radius {radius:.6f} >= 1 per substep): "
             "lower params.kp/kv/ki or raise params.substeps"
         )
+
+
+def checked_plant(fn, what: str):
+    """``fn`` with its input checked: ``u`` must be a finite ``(N, 2)`` array (NaN is caught
+    where ``u`` is concrete; a traced ``u`` has its shape checked)."""
+
+    def plant(u):
+        u = as_array(u, "u", ndim=2)
+        if u.shape[1] != 2:
+            raise ValueError(f"u must have shape (N, 2) for the {what}, got {u.shape}")
+        return fn(u)
+
+    plant.__doc__ = f"The {what}: ``u (N, 2) -> y (N, 2)``, metres."
+    return plant
 
 
 def simulator(params: StageParams | None = None):
@@ -141,10 +170,10 @@ def simulator(params: StageParams | None = None):
         def sample(state, inputs):
             u_k, du_k = inputs
             state = jax.lax.fori_loop(0, params.substeps, lambda _, s: _substep(params, s, u_k, du_k), state)
-            return state, state[0] + state[3]
+            return state, _tool_tip(params, state)
 
         zero = jnp.zeros_like(u[0])
-        _, y = jax.lax.scan(sample, (u[0], zero, zero, zero, zero), (u, u_dot))
+        _, y = jax.lax.scan(sample, (u[0], zero, zero, zero, zero, zero), (u, u_dot))
         return y
 
-    return plant
+    return checked_plant(plant, "stage simulator")

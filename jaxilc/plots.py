@@ -1,0 +1,254 @@
+"""Figures for the 2-axis stage experiments (letter 'r'): error curves, deviations, x-y detail.
+
+Every function takes plain arrays with lengths in metres, plots them in micrometres (the x-y
+plots in millimetres), and writes a 150 dpi PNG atomically: the figure is saved to a temporary
+file beside ``path`` and then moved over it with ``os.replace``, so a reader never sees a
+half-written file. Figures are built with ``matplotlib.figure.Figure`` directly: no pyplot, no
+backend switch. matplotlib is imported inside the functions, so ``import jaxilc.plots`` is cheap.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tempfile
+
+import numpy as np
+
+_DPI = 150
+_BAND_KEYS = ("median", "lo", "hi")
+
+
+def _array(name, value, shape=None, finite=True):
+    """``value`` as a float array; ``shape`` may hold ``None`` for a free (but shared) size."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: not a numeric array ({exc})") from None
+    if a.size == 0:
+        raise ValueError(f"{name}: is empty")
+    if shape is not None and (
+        a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape))
+    ):
+        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}, got {a.shape}")
+    if finite and not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return a
+
+
+def _curves(name, curves):
+    """Check a non-empty dict of label -> value; returns its items as a list."""
+    if not isinstance(curves, dict) or not curves:
+        raise ValueError(f"{name}: expected a non-empty dict of label -> data")
+    return list(curves.items())
+
+
+def _bands(name, curves, length=None):
+    """Check label -> {"median", "lo", "hi"} (1-D, equal lengths, lo <= hi)."""
+    out = {}
+    for label, d in _curves(name, curves):
+        if not isinstance(d, dict) or set(_BAND_KEYS) - set(d):
+            raise ValueError(f"{name}[{label!r}]: expected a dict with keys {_BAND_KEYS}")
+        med = _array(f"{name}[{label!r}]['median']", d["median"], (length,))
+        lo, hi = (_array(f"{name}[{label!r}][{k!r}]", d[k], med.shape) for k in ("lo", "hi"))
+        if np.any(lo > hi):
+            raise ValueError(f"{name}[{label!r}]: 'lo' exceeds 'hi'")
+        out[label] = (med, lo, hi)
+    return out
+
+
+def _um(a):
+    """Metres to micrometres."""
+    return 1e6 * np.asarray(a)
+
+
+def _figure(figsize, nrows=1, ncols=1, **kw):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=_DPI)
+    return fig, fig.subplots(nrows, ncols, squeeze=False, **kw).ravel()
+
+
+def _save(fig, path):
+    """Lay out ``fig`` and write it to ``path`` via a temporary file and ``os.replace``."""
+    path = pathlib.Path(path)
+    fig.tight_layout()
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png.tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            fig.savefig(f, format="png", dpi=_DPI)
+        os.chmod(tmp, 0o644)  # mkstemp makes the file owner-only
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def _plot_bands(ax, bands, x=None):
+    """Median lines with markers and a lo-hi band of the same colour; x defaults to 0, 1, ..."""
+    for label, (med, lo, hi) in bands.items():
+        xs = np.arange(med.size) if x is None else x
+        (line,) = ax.plot(xs, _um(med), marker="o", markersize=3, label=label)
+        ax.fill_between(xs, _um(lo), _um(hi), color=line.get_color(), alpha=0.25, linewidth=0)
+
+
+def _finish(ax, xlabel, ylabel, log=False):
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if log:
+        ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+
+
+def error_vs_iteration(path, curves, *, title):
+    """Median rms error per iteration with a shaded lo-hi band, one curve per label.
+
+    ``curves``: label -> {"median", "lo", "hi"}, each (K+1,) in metres; iteration 0 is the
+    initial input. Plotted in µm on a log axis; each curve gets its own colour.
+    """
+    from matplotlib.ticker import MaxNLocator
+
+    bands = _bands("curves", curves)
+    fig, (ax,) = _figure((7, 4.5))
+    _plot_bands(ax, bands)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    _finish(ax, "iteration", "rms error (µm)", log=True)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def deviation_vs_time(path, t, before, after, *, title, after_label="after 20 iterations"):
+    """Output error y - target of the x and y axes over time, before and after ILC.
+
+    ``t``: (N,) seconds; ``before``, ``after``: (N, 2) errors in metres. Two stacked panels.
+    """
+    t = _array("t", t, (None,))
+    before = _array("before", before, (t.size, 2))
+    after = _array("after", after, (t.size, 2))
+    fig, axes = _figure((8, 5.5), 2, 1, sharex=True)
+    for j, (ax, axis) in enumerate(zip(axes, "xy")):
+        ax.plot(t, _um(before[:, j]), linewidth=1, label="before ILC")
+        ax.plot(t, _um(after[:, j]), linewidth=1, label=after_label)
+        _finish(ax, "time (s)" if j == 1 else "", f"{axis} error (µm)")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def _offsets(target, band):
+    """The target path offset by ±band along its local normal (central differences).
+
+    Repeated points are dropped first; a path whose ends coincide is treated as closed. At sharp
+    corners the offset lines overshoot or cross: they are a guide to the eye, not a buffer.
+    """
+    keep = np.r_[True, np.any(np.diff(target, axis=0) != 0, axis=1)]
+    p = target[keep]
+    if len(p) < 2:
+        raise ValueError("target: needs at least two distinct points")
+    closed = len(p) > 2 and np.allclose(p[0], p[-1], rtol=0, atol=1e-12)
+    if closed:
+        p = p[:-1]
+        tangent = np.roll(p, -1, axis=0) - np.roll(p, 1, axis=0)
+    else:
+        tangent = np.gradient(p, axis=0)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+    ends = (lambda a: np.vstack([a, a[:1]])) if closed else (lambda a: a)
+    return ends(p + band * normal), ends(p - band * normal)
+
+
+def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None):
+    """Target path, a ±band guide and trajectories in the x-y plane (mm): whole and detail.
+
+    ``target``: (N, 2) metres; ``trajectories``: label -> (N, 2) metres. ``zoom``:
+    (x_center, y_center, half_width) in metres for the right panel; by default the target point
+    where the first trajectory deviates most, half-width 1 mm.
+    """
+    from matplotlib.patches import Rectangle
+
+    target = _array("target", target, (None, 2))
+    trajs = {
+        label: _array(f"trajectories[{label!r}]", xy, target.shape)
+        for label, xy in _curves("trajectories", trajectories)
+    }
+    band = float(_array("band", band, ()))
+    if band <= 0:
+        raise ValueError(f"band: must be positive, got {band}")
+    if zoom is None:
+        first = next(iter(trajs.values()))
+        worst = np.argmax(np.linalg.norm(first - target, axis=1))
+        zoom = (*target[worst], 1e-3)
+    xc, yc, half = _array("zoom", zoom, (3,))
+    if half <= 0:
+        raise ValueError(f"zoom: half_width must be positive, got {half}")
+    upper, lower = _offsets(target, band)
+
+    fig, axes = _figure((12, 6), 1, 2)
+    for ax in axes:
+        ax.plot(*(1e3 * target.T), color="black", linewidth=0.8, label="target")
+        ax.plot(
+            *(1e3 * upper.T), "--", color="grey", linewidth=0.8, label=f"±{band * 1e6:g} µm band"
+        )
+        ax.plot(*(1e3 * lower.T), "--", color="grey", linewidth=0.8)
+        for label, xy in trajs.items():
+            ax.plot(*(1e3 * xy.T), linewidth=1, label=label)
+        ax.set_aspect("equal", adjustable="datalim" if ax is axes[0] else "box")
+    axes[0].add_patch(
+        Rectangle(
+            (1e3 * (xc - half), 1e3 * (yc - half)),
+            2e3 * half,
+            2e3 * half,
+            fill=False,
+            edgecolor="red",
+            linewidth=0.8,
+            label="detail",
+        )
+    )
+    axes[1].set_xlim(1e3 * (xc - half), 1e3 * (xc + half))
+    axes[1].set_ylim(1e3 * (yc - half), 1e3 * (yc + half))
+    for ax, name in zip(axes, ("whole letter", "detail")):
+        _finish(ax, "x (mm)", "y (mm)")
+        ax.set_title(name)
+    axes[1].get_legend().remove()
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def normalised_vs_iteration(path, curves, *, title):
+    """rms error normalised by its iteration-0 value, one curve per label (e.g. "c = 0.2").
+
+    ``curves``: label -> (K+1,) dimensionless arrays. Log y axis.
+    """
+    from matplotlib.ticker import MaxNLocator
+
+    items = [
+        (label, _array(f"curves[{label!r}]", v, (None,))) for label, v in _curves("curves", curves)
+    ]
+    fig, (ax,) = _figure((7, 4.5))
+    for label, v in items:
+        ax.plot(np.arange(v.size), v, marker="o", markersize=3, label=label)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    _finish(ax, "iteration", "rms / rms at iteration 0", log=True)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def rms_vs_c(path, c, at, *, title):
+    """rms error (median with lo-hi band) against the step-size exponent c.
+
+    ``c``: (C,) exponents; ``at``: label -> {"median", "lo", "hi"}, each (C,) in metres, e.g.
+    "after 10 iterations". Points are drawn in increasing c.
+    """
+    c = _array("c", c, (None,))
+    bands = _bands("at", at, c.size)
+    order = np.argsort(c)
+    fig, (ax,) = _figure((7, 4.5))
+    _plot_bands(ax, {k: tuple(a[order] for a in v) for k, v in bands.items()}, c[order])
+    _finish(ax, "step-size exponent c (η_k = η0 k^-c)", "rms error (µm)", log=True)
+    ax.set_title(title)
+    return _save(fig, path)

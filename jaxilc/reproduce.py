@@ -1,0 +1,268 @@
+"""``jaxilc reproduce``: the paper's study (§5) on the precision-stage case study.
+
+NL2 (or the physics simulator, ``truth="stage"``) plays the machine; LM or NL1 supplies the
+derivatives. Every study is one :func:`jaxilc.study` call (noise realizations × step-size
+exponents in one ``jax.vmap``). Writes one PNG per paper figure and ``results.json`` (the
+numbers behind every figure, the σ table, the settings and which findings reproduce), each
+atomically; ``results.json`` is written last, so its presence means the run completed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from jaxilc._study import NOISE_STD
+
+TRUTHS = ("nl2", "stage")
+FIGURES = (
+    "error_vs_iteration_init_xi.png",
+    "error_vs_iteration_inits.png",
+    "deviation_vs_time_lm.png",
+    "deviation_vs_time_nl1.png",
+    "xy_detail.png",
+    "normalised_vs_iteration.png",
+    "rms_vs_c.png",
+)
+COMPARE_C = (0.2, 0.5, 0.9)  #: the exponents of the normalised-error figure
+AFTER = 20  #: iterations of the before/after figures
+
+
+class Settings(NamedTuple):
+    """What a reproduction run does; :data:`FULL` and :data:`QUICK` are the presets."""
+
+    realizations: int = 8
+    iterations: int = 50
+    c: float = 0.5  #: step-size exponent of the comparison studies
+    c_grid: tuple = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+    eta0: float = 1.0
+    noise_std: float = NOISE_STD
+    truth: str = "nl2"
+    seed: int = 0
+
+
+FULL = Settings()
+QUICK = Settings(realizations=2, iterations=20, c_grid=COMPARE_C)
+
+
+def check_settings(settings: Settings) -> Settings:
+    """Refuse settings a run could not honour, before any work starts."""
+    for name in ("realizations", "iterations"):
+        value = getattr(settings, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    cs = (settings.c, *settings.c_grid, *COMPARE_C)
+    if not all(0 < float(c) <= 1 for c in cs):
+        raise ValueError(f"step-size exponents c must lie in (0, 1], got {settings.c_grid} and c={settings.c}")
+    if settings.truth not in TRUTHS:
+        raise ValueError(f"truth must be one of {TRUTHS}, got {settings.truth!r}")
+    if not settings.noise_std >= 0:
+        raise ValueError(f"noise_std must be non-negative, got {settings.noise_std}")
+    if not settings.eta0 > 0:
+        raise ValueError(f"eta0 must be positive, got {settings.eta0}")
+    return settings
+
+
+def check_out(out: Path, force: bool) -> None:
+    """``out`` must not already hold results unless ``force``."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a directory")
+    held = [name for name in ("results.json", *FIGURES) if (out / name).exists()]
+    if held and not force:
+        raise FileExistsError(f"{out} already holds results ({', '.join(held[:3])}...); pass --force to overwrite")
+
+
+def write_json(path: Path, data) -> None:
+    """Write ``data`` as JSON atomically (temporary file in the same folder, then rename)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=1)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _um(x) -> list:
+    return np.round(np.asarray(x) * 1e6, 4).tolist()
+
+
+def _band(summary, index=0) -> dict:
+    """Median and 5–95 % band of one row of a summary, for plots and JSON (m)."""
+    return {"median": summary.median[index], "lo": summary.q05[index], "hi": summary.q95[index]}
+
+
+def _band_um(band: dict) -> dict:
+    return {key: _um(value) for key, value in band.items()}
+
+
+def _findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: dict, at: tuple) -> list:
+    lm, nl1 = curves_xi["LM"]["median"], curves_xi["NL1"]["median"]
+    ratio = max(lm[-1], nl1[-1]) / min(lm[-1], nl1[-1])
+    early = min(5, len(lm) - 1)
+    findings = [
+        {"finding": "LM and NL1 derivatives converge to the same order of magnitude",
+         "reproduced": bool(ratio < 10),
+         "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um, NL1 {nl1[-1] * 1e6:.2f} um (ratio {ratio:.2f})"},
+        {"finding": "LM converges to a lower error than NL1",
+         "reproduced": bool(lm[-1] < nl1[-1]),
+         "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um vs NL1 {nl1[-1] * 1e6:.2f} um"},
+        {"finding": "LM converges faster than NL1",
+         "reproduced": bool(lm[early] < nl1[early]),
+         "evidence": f"median rms after {early} iterations LM {lm[early] * 1e6:.2f} um vs NL1 {nl1[early] * 1e6:.2f} um"},
+    ]
+    finals = {k: v for k, v in finals_by_init.items()}
+    lo_name, hi_name = min(finals, key=finals.get), max(finals, key=finals.get)
+    separated = spread_by_init[lo_name][1] < spread_by_init[hi_name][0]
+    findings.append(
+        {"finding": "the initialisation changes the final error (local minima)",
+         "reproduced": bool(separated and finals[hi_name] > 1.1 * finals[lo_name]),
+         "evidence": "final median rms with LM: "
+         + ", ".join(f"{k} {v * 1e6:.2f} um" for k, v in finals.items())
+         + f"; 5-95 % bands of {lo_name} and {hi_name} {'do not overlap' if separated else 'overlap'}"})
+    c = np.asarray(grid["c"])
+    first, last = np.asarray(grid[at[0]]), np.asarray(grid[at[1]])
+    mid = (c >= 0.3 - 1e-9) & (c <= 0.6 + 1e-9)
+    if mid.any():
+        ok = bool(np.any((first[mid] <= 1.25 * first.min()) & (last[mid] <= 1.25 * last.min())))
+        evidence = (f"median rms after {at[0]} / {at[1]} iterations: "
+                    + ", ".join(f"c={ci:.1f}: {a * 1e6:.2f}/{b * 1e6:.2f} um" for ci, a, b in zip(c, first, last))
+                    + "; reproduced when some c in [0.3, 0.6] is within 25 % of the best c at both")
+    else:
+        ok, evidence = False, f"no c in [0.3, 0.6] in the grid {c.tolist()}"
+    findings.append({"finding": "c between about 0.3 and 0.6 decreases fast without hurting the steady state",
+                     "reproduced": ok, "evidence": evidence})
+    return findings
+
+
+def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: bool = True) -> dict:
+    """Run the study with ``settings``, write the figures and ``results.json`` to ``out``;
+    returns the results."""
+    import jax
+    import tqdm
+
+    import jaxilc
+    import jaxilc.stage as stage
+    from jaxilc import plots
+
+    settings = check_settings(settings)
+    out = Path(out)
+    check_out(out, force)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    say = tqdm.tqdm.write if progress else (lambda *_: None)
+
+    problem = stage.problem()
+    xi = np.asarray(problem.target)
+    truth = stage.load_model("nl2") if settings.truth == "nl2" else stage.simulator()
+    models = {"LM": stage.load_model("lm"), "NL1": stage.load_model("nl1")}
+    jacobians = {"LM": stage.load_jacobian("lm"), "NL1": stage.load_jacobian("nl1")}
+    say("initial inputs: constant velocity, time-optimal (LM), refined (NL1) ...")
+    inits = {kind: stage.initial_input(kind) for kind in stage.INITIAL_INPUTS}
+    K, R = settings.iterations, settings.realizations
+    k_after = min(AFTER, K)
+    k_first, k_last = min(10, K), K
+
+    jobs = [("init_xi", name, "constant_velocity", (settings.c,)) for name in models]
+    jobs += [("inits", name, kind, (settings.c,)) for name in models for kind in ("time_optimal", "refined")]
+    jobs += [("c_grid", "LM", "time_optimal", tuple(sorted(set(settings.c_grid) | set(COMPARE_C))))]
+    runs, timings = {}, {}
+    for group, name, kind, cs in tqdm.tqdm(jobs, desc="studies", unit="study", disable=not progress):
+        t0 = time.perf_counter()
+        runs[group, name, kind] = jaxilc.study(
+            problem, truth, models[name], inits[kind], iterations=K, realizations=R, c=np.asarray(cs),
+            eta0=settings.eta0, noise_std=settings.noise_std, seed=settings.seed, jacobian=jacobians[name])
+        timings[f"{group}/{name}/{kind}"] = round(time.perf_counter() - t0, 2)
+        say(f"  {group:8s} {name:4s} {kind:18s} c={list(cs)}: final median rms "
+            f"{runs[group, name, kind].summary.median[:, -1].min() * 1e6:.2f} um ({timings[f'{group}/{name}/{kind}']:.0f} s)")
+
+    truth_jit = jax.jit(truth)
+    studies = {}
+    curves_xi = {name: _band(runs["init_xi", name, "constant_velocity"].summary) for name in models}
+    plots.error_vs_iteration(out / FIGURES[0], curves_xi,
+                             title=f"constant-velocity initialisation, c = {settings.c}, truth {settings.truth.upper()}")
+    studies["error_vs_iteration_init_xi"] = {name: _band_um(b) for name, b in curves_xi.items()}
+
+    curves_inits = {f"{name}, {kind.replace('_', '-')}": _band(runs["inits", name, kind].summary)
+                    for name in models for kind in ("time_optimal", "refined")}
+    plots.error_vs_iteration(out / FIGURES[1], curves_inits, title=f"time-optimal and refined initialisations, c = {settings.c}")
+    studies["error_vs_iteration_inits"] = {label: _band_um(b) for label, b in curves_inits.items()}
+
+    t = np.arange(problem.n_samples) * problem.dt
+    after = {}
+    for name, figure in zip(models, FIGURES[2:4]):
+        u = runs["init_xi", name, "constant_velocity"].result.u[0, 0]  # c, realization 0
+        before_err = np.asarray(truth_jit(u[0])) - xi
+        after[name] = np.asarray(truth_jit(u[k_after]))
+        after_err = after[name] - xi
+        plots.deviation_vs_time(out / figure, t, before_err, after_err, after_label=f"after {k_after} iterations",
+                                title=f"output error before and after {k_after} iterations, {name} derivatives")
+        studies[figure[:-4]] = {"t_s": np.round(t, 6).tolist(), "before_um": _um(before_err), "after_um": _um(after_err),
+                                "rms_before_um": float(problem.rms(before_err + xi)) * 1e6,
+                                "rms_after_um": float(problem.rms(after_err + xi)) * 1e6, "after_iterations": k_after}
+    initial_output = np.asarray(truth_jit(inits["constant_velocity"]))
+    trajectories = {"before ILC": initial_output, **{f"after {k_after} iterations, {n}": after[n] for n in models}}
+    plots.xy_detail(out / FIGURES[4], xi, trajectories, band=20e-6, title=f"before and after {k_after} iterations")
+    studies["xy_detail"] = {"target_mm": np.round(xi * 1e3, 7).tolist(),
+                            **{label: np.round(v * 1e3, 7).tolist() for label, v in trajectories.items()}}
+
+    grid = runs["c_grid", "LM", "time_optimal"]
+    rms = grid.result.rms  # (C, R, K+1)
+    normalised = {f"c = {c:.1f}": np.median(rms[i] / rms[i, :, :1], axis=0)
+                  for i, c in enumerate(grid.c) if any(np.isclose(c, COMPARE_C))}
+    plots.normalised_vs_iteration(out / FIGURES[5], normalised, title="LM, time-optimal initialisation")
+    studies["normalised_vs_iteration"] = {label: np.round(v, 8).tolist() for label, v in normalised.items()}
+
+    in_grid = np.array([any(np.isclose(c, settings.c_grid)) for c in grid.c])
+    c_vals = grid.c[in_grid]
+    at = {f"after {k} iterations": {"median": grid.summary.median[in_grid, k], "lo": grid.summary.q05[in_grid, k],
+                                    "hi": grid.summary.q95[in_grid, k]} for k in sorted({k_first, k_last})}
+    plots.rms_vs_c(out / FIGURES[6], c_vals, at, title="LM, time-optimal initialisation")
+    studies["rms_vs_c"] = {"c": c_vals.tolist(), **{label: _band_um(b) for label, b in at.items()}}
+
+    finals = {"constant_velocity": curves_xi["LM"]["median"][-1],
+              **{kind: runs["inits", "LM", kind].summary.median[0, -1] for kind in ("time_optimal", "refined")}}
+    spreads = {"constant_velocity": (curves_xi["LM"]["lo"][-1], curves_xi["LM"]["hi"][-1]),
+               **{kind: (runs["inits", "LM", kind].summary.q05[0, -1], runs["inits", "LM", kind].summary.q95[0, -1])
+                  for kind in ("time_optimal", "refined")}}
+    grid_medians = {"c": c_vals, "first": at[f"after {k_first} iterations"]["median"],
+                    "last": at[f"after {k_last} iterations"]["median"]}
+    findings = _findings(curves_xi, finals, spreads, grid_medians, ("first", "last"))
+    for f in findings:
+        f["evidence"] = f["evidence"].replace("after first", f"after {k_first}").replace("/ last", f"/ {k_last}")
+
+    say("prediction-error table ...")
+    results = {
+        "sigma_um": stage.sigma_table(),
+        "initial_rms_um": {kind: float(problem.rms(truth_jit(u))) * 1e6 for kind, u in inits.items()},
+        "studies": studies,
+        "findings": findings,
+        "settings": {**settings._asdict(), "compare_c": list(COMPARE_C), "after_iterations": k_after,
+                     "figures": list(FIGURES), "seconds": round(time.perf_counter() - start, 1),
+                     "seconds_per_study": timings, "jaxilc": jaxilc.__version__},
+    }
+    write_json(out / "results.json", results)
+    return results
+
+
+def print_summary(results: dict) -> None:
+    """The table a user reads at the end of a run."""
+    print("\nprediction error sigma (um):", ", ".join(f"{k.upper()} {v:.2f}" for k, v in results["sigma_um"].items()))
+    print("initial rms (um):", ", ".join(f"{k} {v:.1f}" for k, v in results["initial_rms_um"].items()))
+    xi = results["studies"]["error_vs_iteration_init_xi"]
+    print(f"\n{'derivatives':12s} {'rms at 0':>10s} {'final median':>13s} {'5-95 %':>19s}")
+    for name, band in xi.items():
+        print(f"{name:12s} {band['median'][0]:8.2f} um {band['median'][-1]:10.2f} um "
+              f"{band['lo'][-1]:8.2f}-{band['hi'][-1]:.2f} um")
+    print()
+    for f in results["findings"]:
+        print(f"[{'reproduced' if f['reproduced'] else 'NOT reproduced':>14s}] {f['finding']}\n{'':17s}{f['evidence']}")
+    print(f"\n{results['settings']['seconds']:.0f} s in all")

@@ -1,0 +1,76 @@
+"""``jaxilc reproduce``: every file with the documented keys; refusals before any work."""
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxilc import cli, reproduce
+
+PNG = b"\x89PNG"
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    cli.main(["reproduce", "--out", str(out), "--quick"])
+    return out
+
+
+def test_quick_run_writes_every_figure_and_the_documented_results(quick_run):
+    for name in reproduce.FIGURES:
+        data = (quick_run / name).read_bytes()
+        assert data.startswith(PNG) and len(data) > 5000, name
+    assert not list(quick_run.glob("*.tmp"))
+    results = json.loads((quick_run / "results.json").read_text())
+    assert set(results) >= {"sigma_um", "studies", "findings", "settings"}
+    assert set(results["sigma_um"]) == {"lm", "nl1", "nl2"}
+    assert set(results["studies"]) == {name[:-4] for name in reproduce.FIGURES}
+    for finding in results["findings"]:
+        assert set(finding) == {"finding", "reproduced", "evidence"} and isinstance(finding["reproduced"], bool)
+    assert len(results["findings"]) == 5
+    settings = results["settings"]
+    assert settings["realizations"] == reproduce.QUICK.realizations and settings["truth"] == "nl2"
+    K = settings["iterations"]
+    for curve in results["studies"]["error_vs_iteration_init_xi"].values():
+        assert len(curve["median"]) == K + 1
+        assert np.all(np.array(curve["lo"]) <= np.array(curve["hi"]))
+    # the rms of the initial input is the same whichever model gives the derivatives
+    xi = results["studies"]["error_vs_iteration_init_xi"]
+    assert xi["LM"]["median"][0] == pytest.approx(xi["NL1"]["median"][0], rel=1e-9)
+    assert xi["LM"]["median"][0] == pytest.approx(results["initial_rms_um"]["constant_velocity"], rel=1e-3)
+
+
+def test_existing_results_are_not_overwritten_without_force(quick_run, capsys):
+    before = (quick_run / "results.json").read_bytes()
+    with pytest.raises(SystemExit):
+        cli.main(["reproduce", "--out", str(quick_run), "--quick"])
+    assert "--force" in capsys.readouterr().err
+    assert (quick_run / "results.json").read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "flags,message",
+    [
+        (["--realizations", "-3"], "positive integer"),
+        (["--iterations", "0"], "positive integer"),
+        (["--c", "1.5"], "(0, 1]"),
+        (["--c-grid", "0.2", "0"], "(0, 1]"),
+        (["--truth", "nl3"], "invalid choice"),
+        (["--noise-std", "-1e-6"], "non-negative"),
+    ],
+)
+def test_invalid_flags_are_refused_before_any_work(tmp_path, capsys, flags, message):
+    with pytest.raises(SystemExit):
+        cli.main(["reproduce", "--out", str(tmp_path / "never"), *flags])
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
+
+
+def test_truth_stage_smoke(tmp_path):
+    settings = reproduce.Settings(realizations=1, iterations=2, c_grid=(0.5,), truth="stage")
+    results = reproduce.reproduce(tmp_path, settings, progress=False)
+    assert results["settings"]["truth"] == "stage"
+    assert all((tmp_path / name).stat().st_size > 5000 for name in reproduce.FIGURES)
+    curves = results["studies"]["error_vs_iteration_init_xi"]
+    assert all(np.all(np.isfinite(c["median"])) for c in curves.values())

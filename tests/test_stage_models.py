@@ -1,0 +1,122 @@
+"""The case study's shipped models and initial inputs (jaxilc.stage)."""
+
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxilc
+import jaxilc.stage as stage
+from jaxilc.models import as_plant
+from jaxilc.stage import _models
+
+
+@pytest.mark.parametrize("name", stage.MODELS)
+def test_shipped_models_load_and_run_without_training(name):
+    model = stage.load_model(name)
+    xi = stage.letter_r()
+    y, truth = jax.jit(model)(xi), jax.jit(stage.simulator())(xi)
+    assert y.shape == (314, 2) and bool(jnp.all(jnp.isfinite(y)))
+    # a prediction of the stage: far closer to what it does than the reference is
+    assert float(jnp.linalg.norm(y - truth)) < 0.5 * float(jnp.linalg.norm(xi - truth))
+    u = stage.letter_r(120)
+    F = jaxilc.model_jacobian(model, u)
+    assert F.shape == (240, 240) and bool(jnp.all(jnp.isfinite(F)))
+    blocks = np.asarray(F).reshape(120, 2, 120, 2).transpose(0, 2, 1, 3)
+    assert np.all(blocks[np.triu_indices(120, 1)] == 0)  # causal
+
+
+@pytest.mark.parametrize("name,window", [("nl1", 80), ("nl2", 200)])
+def test_nl_windows_are_really_80_and_200_samples(name, window):
+    mlp = stage.load_mlp(name)
+    assert mlp.window == window
+    term = jax.jit(as_plant(mlp))  # NL = LM + this term
+    u = stage.letter_r(400)
+    bumped = u.at[50].add(2e-4)
+    dy = np.abs(np.asarray(term(bumped) - term(u))).max(axis=1)
+    assert np.all(dy[:50] == 0) and dy[50] > 0
+    assert np.all(dy[50 + window :] == 0)  # older than the window: no effect
+    assert dy[50 : 50 + window].max() > 0
+
+
+def test_sigma_table_ordering_of_the_shipped_models():
+    sigma = stage.sigma_table()
+    assert set(sigma) == set(stage.MODELS)
+    assert sigma["lm"] >= 5 * sigma["nl1"] and sigma["nl2"] < sigma["nl1"]
+
+
+def test_saved_and_loaded_weights_give_identical_outputs(tmp_path):
+    u = stage.letter_r(64)
+    lm = _models.read_lm(_models.WEIGHTS_DIR / "lm.npz")
+    mlp = stage.load_mlp("nl1")
+    _models.save_lm(tmp_path / "lm.npz", lm)
+    _models.save_mlp(tmp_path / "nl1.npz", mlp, (64, 64), {})
+    np.testing.assert_array_equal(stage.load_model("nl1", tmp_path)(u), stage.load_model("nl1")(u))
+    np.testing.assert_array_equal(stage.load_model("lm", tmp_path)(u), stage.load_model("lm")(u))
+
+
+def test_missing_or_corrupt_weights_say_how_to_regenerate(tmp_path):
+    with pytest.raises(FileNotFoundError, match="jaxilc train"):
+        stage.load_model("lm", tmp_path)
+    shutil.copy(_models.WEIGHTS_DIR / "lm.npz", tmp_path / "lm.npz")
+    with pytest.raises(FileNotFoundError, match="missing.*jaxilc train"):
+        stage.load_model("nl2", tmp_path)
+    data = (_models.WEIGHTS_DIR / "nl2.npz").read_bytes()
+    (tmp_path / "nl2.npz").write_bytes(data[: len(data) // 2])  # truncated
+    with pytest.raises(ValueError, match="corrupt.*jaxilc train"):
+        stage.load_model("nl2", tmp_path)
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF  # one flipped byte inside a parameter array
+    (tmp_path / "nl2.npz").write_bytes(bytes(flipped))
+    with pytest.raises(ValueError, match="corrupt"):
+        stage.load_model("nl2", tmp_path)
+    shutil.copy(_models.WEIGHTS_DIR / "nl1.npz", tmp_path / "nl2.npz")  # the wrong window
+    with pytest.raises(ValueError, match="window 80"):
+        stage.load_model("nl2", tmp_path)
+
+
+def test_models_reject_bad_names_and_inputs():
+    with pytest.raises(ValueError, match="'lm', 'nl1', 'nl2'"):
+        stage.load_model("nl3")
+    model = stage.load_model("lm")
+    with pytest.raises(ValueError, match="u must have shape"):
+        model(jnp.zeros((10, 3)))
+    with pytest.raises(ValueError, match="u contains NaN"):
+        model(jnp.full((10, 2), jnp.nan))
+    with pytest.raises(ValueError, match="u must have ndim"):
+        stage.simulator()(jnp.zeros(10))
+    with pytest.raises(ValueError, match="constant_velocity"):
+        stage.initial_input("fastest")
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    return {kind: stage.initial_input(kind) for kind in stage.INITIAL_INPUTS}
+
+
+def _rms_um(y, target):
+    return float(jnp.sqrt(jnp.mean(jnp.sum((y - target) ** 2, axis=1)))) * 1e6
+
+
+def test_initial_inputs_within_limits_and_ordered(inputs):
+    problem = stage.problem()
+    xi = problem.target
+    np.testing.assert_array_equal(inputs["constant_velocity"], xi)
+    nl1 = jax.jit(stage.load_model("nl1"))
+    for kind in ("time_optimal", "refined"):
+        u = inputs[kind]
+        assert u.shape == (314, 2)
+        assert float(problem.constraint_violation(u)) <= 1e-9, kind
+    # time-optimal runs ahead of the time-indexed target: millimetres from it
+    assert _rms_um(inputs["time_optimal"], xi) > 1000
+    # the refined input, solved offline on NL1, is far closer to the target on NL1
+    assert _rms_um(nl1(inputs["refined"]), xi) < 0.1 * _rms_um(nl1(inputs["time_optimal"]), xi)
+
+
+@pytest.mark.parametrize("name", stage.MODELS)
+def test_shipped_jacobians_equal_jacfwd(name):
+    u = stage.letter_r(90)
+    expected = jaxilc.model_jacobian(stage.load_model(name), u)
+    np.testing.assert_allclose(stage.load_jacobian(name)(u), expected, rtol=1e-9, atol=1e-12)
