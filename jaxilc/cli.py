@@ -50,7 +50,8 @@ def _add_reproduce(sub) -> None:
     p.add_argument("--c", type=_exponent, default=FULL.c,
                    help=f"step-size exponent of the comparison studies, eta_k = eta0 k^-c (default {FULL.c})")
     p.add_argument("--c-grid", type=_exponent, nargs="+", default=None,
-                   help="exponents of the rms-vs-c figure (default 0.1 0.2 ... 1.0, --quick 0.2 0.5 0.9)")
+                   help=f"exponents of the rms-vs-c figure (default {' '.join(map(str, FULL.c_grid))}, "
+                   f"--quick {' '.join(map(str, QUICK.c_grid))})")
     p.add_argument("--seed", type=int, default=FULL.seed, help=f"noise seed (default {FULL.seed})")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
 

@@ -37,10 +37,10 @@ AFTER = 20  #: iterations of the before/after figures
 class Settings(NamedTuple):
     """What a reproduction run does; :data:`FULL` and :data:`QUICK` are the presets."""
 
-    realizations: int = 8
+    realizations: int = 6
     iterations: int = 50
     c: float = 0.5  #: step-size exponent of the comparison studies
-    c_grid: tuple = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+    c_grid: tuple = (0.1, 0.2, 0.3, 0.5, 0.7, 0.9, 1.0)
     eta0: float = 1.0
     noise_std: float = NOISE_STD
     truth: str = "nl2"
@@ -104,10 +104,16 @@ def _band_um(band: dict) -> dict:
     return {key: _um(value) for key, value in band.items()}
 
 
-def _findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: dict, at: tuple) -> list:
+def _findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: dict) -> list:
+    """The paper's findings, each judged on our figures. ``curves_xi``: LM/NL1 bands from the
+    constant-velocity start; ``finals_by_init`` / ``spread_by_init``: LM's final median and
+    5-95 % band per initialisation; ``grid``: ``c`` and the median rms after ``k_first`` and
+    ``k_last`` iterations for each ``c``."""
     lm, nl1 = curves_xi["LM"]["median"], curves_xi["NL1"]["median"]
     ratio = max(lm[-1], nl1[-1]) / min(lm[-1], nl1[-1])
-    early = min(5, len(lm) - 1)
+    near = 1.05 * min(lm[-1], nl1[-1])
+    reach = {name: int(np.argmax(c <= near)) if np.any(c <= near) else None for name, c in (("LM", lm), ("NL1", nl1))}
+    faster = reach["LM"] is not None and (reach["NL1"] is None or reach["LM"] < reach["NL1"])
     findings = [
         {"finding": "LM and NL1 derivatives converge to the same order of magnitude",
          "reproduced": bool(ratio < 10),
@@ -116,10 +122,11 @@ def _findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid:
          "reproduced": bool(lm[-1] < nl1[-1]),
          "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um vs NL1 {nl1[-1] * 1e6:.2f} um"},
         {"finding": "LM converges faster than NL1",
-         "reproduced": bool(lm[early] < nl1[early]),
-         "evidence": f"median rms after {early} iterations LM {lm[early] * 1e6:.2f} um vs NL1 {nl1[early] * 1e6:.2f} um"},
+         "reproduced": bool(faster),
+         "evidence": f"iterations until the median rms is within 5 % of the better final value ({near * 1e6:.2f} um): "
+         f"LM {reach['LM']}, NL1 {reach['NL1']} (None: never)"},
     ]
-    finals = {k: v for k, v in finals_by_init.items()}
+    finals = dict(finals_by_init)
     lo_name, hi_name = min(finals, key=finals.get), max(finals, key=finals.get)
     separated = spread_by_init[lo_name][1] < spread_by_init[hi_name][0]
     findings.append(
@@ -127,13 +134,14 @@ def _findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid:
          "reproduced": bool(separated and finals[hi_name] > 1.1 * finals[lo_name]),
          "evidence": "final median rms with LM: "
          + ", ".join(f"{k} {v * 1e6:.2f} um" for k, v in finals.items())
-         + f"; 5-95 % bands of {lo_name} and {hi_name} {'do not overlap' if separated else 'overlap'}"})
+         + f"; highest/lowest {finals[hi_name] / finals[lo_name]:.3f} (reproduced above 1.1 with the 5-95 % bands"
+         f" apart); the bands of {lo_name} and {hi_name} {'do not overlap' if separated else 'overlap'}"})
     c = np.asarray(grid["c"])
-    first, last = np.asarray(grid[at[0]]), np.asarray(grid[at[1]])
+    first, last = np.asarray(grid["first"]), np.asarray(grid["last"])
     mid = (c >= 0.3 - 1e-9) & (c <= 0.6 + 1e-9)
     if mid.any():
         ok = bool(np.any((first[mid] <= 1.25 * first.min()) & (last[mid] <= 1.25 * last.min())))
-        evidence = (f"median rms after {at[0]} / {at[1]} iterations: "
+        evidence = (f"median rms after {grid['k_first']} / {grid['k_last']} iterations: "
                     + ", ".join(f"c={ci:.1f}: {a * 1e6:.2f}/{b * 1e6:.2f} um" for ci, a, b in zip(c, first, last))
                     + "; reproduced when some c in [0.3, 0.6] is within 25 % of the best c at both")
     else:
@@ -233,11 +241,9 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     spreads = {"constant_velocity": (curves_xi["LM"]["lo"][-1], curves_xi["LM"]["hi"][-1]),
                **{kind: (runs["inits", "LM", kind].summary.q05[0, -1], runs["inits", "LM", kind].summary.q95[0, -1])
                   for kind in ("time_optimal", "refined")}}
-    grid_medians = {"c": c_vals, "first": at[f"after {k_first} iterations"]["median"],
-                    "last": at[f"after {k_last} iterations"]["median"]}
-    findings = _findings(curves_xi, finals, spreads, grid_medians, ("first", "last"))
-    for f in findings:
-        f["evidence"] = f["evidence"].replace("after first", f"after {k_first}").replace("/ last", f"/ {k_last}")
+    grid_medians = {"c": c_vals, "first": at[f"after {k_first} iterations"]["median"], "k_first": k_first,
+                    "last": at[f"after {k_last} iterations"]["median"], "k_last": k_last}
+    findings = _findings(curves_xi, finals, spreads, grid_medians)
 
     say("prediction-error table ...")
     results = {

@@ -115,6 +115,7 @@ def test_windowed_jacobian_equals_jacfwd_with_and_without_a_base():
         plant = as_plant(model, b)
         expected = jax.jacfwd(plant)(u).reshape(40, 40)
         np.testing.assert_allclose(windowed_jacobian(model, b)(u), expected, rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(windowed_jacobian(model, base, base.jacobian)(u), expected, rtol=1e-10, atol=1e-14)
     short = u[:4]  # shorter than the window: every lag folds onto u(0)
     np.testing.assert_allclose(windowed_jacobian(model)(short), jax.jacfwd(as_plant(model))(short).reshape(8, 8),
                                rtol=1e-10, atol=1e-14)

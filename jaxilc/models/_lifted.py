@@ -43,16 +43,23 @@ class LiftedLinear(NamedTuple):
     def __call__(self, u: jax.Array) -> jax.Array:
         return jnp.einsum("nlj,lij->ni", _lagged(jnp.asarray(u), self.H.shape[0]), self.H) + self.c[None, :]
 
+    def jacobian(self, u: jax.Array) -> jax.Array:
+        """The lifted ``G`` ``(N·m, N·m_u)`` for a trial shaped like ``u`` (its values do not
+        matter): pass it as ``jaxilc.SQPILC(..., jacobian=model.jacobian)``, far cheaper than
+        ``jax.jacfwd`` through the convolution."""
+        N = u.shape[0]
+        H = jax.lax.optimization_barrier(self.H)  # keep XLA from folding G into a constant
+        L, m, m_u = H.shape
+        zeros = jnp.zeros((N + 1, m, m_u), H.dtype)
+        lag = np.subtract.outer(np.arange(N), np.arange(N))
+        blocks = jnp.concatenate([H, zeros])[np.where((lag >= 0) & (lag < L), lag, L)]  # (N, N, m, m_u)
+        tail = jnp.concatenate([jnp.cumsum(H[::-1], axis=0)[::-1], zeros])  # tail[i] = Σ_{l≥i} H_l
+        blocks = blocks.at[:, 0].add(tail[1 : N + 1])  # inputs before the start, held at u(0)
+        return blocks.transpose(0, 2, 1, 3).reshape(N * m, N * m_u)
+
     def matrix(self, N: int) -> jax.Array:
         """The lifted ``G`` ``(N·m, N·m_u)`` of a trial of ``N`` samples."""
-        H = np.asarray(self.H)
-        L, m, m_u = H.shape
-        G = np.zeros((N, m, N, m_u))
-        for i in range(N):
-            for l in range(min(L, i + 1)):
-                G[i, :, i - l] = H[l]
-            G[i, :, 0] += H[i + 1 : L].sum(axis=0)  # inputs before the start, held at u(0)
-        return jnp.asarray(G.reshape(N * m, N * m_u))
+        return self.jacobian(jnp.zeros((N, self.H.shape[2])))
 
 
 def fit_lifted_linear(u, y, lags: int | None = None, ridge: float = 1e-12) -> LiftedLinear:

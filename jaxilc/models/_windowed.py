@@ -85,7 +85,8 @@ def as_plant(model: nnx.Module, base: Callable[[jax.Array], jax.Array] | None = 
     return _with_base(lambda u: nnx.merge(graphdef, state)(u), base)
 
 
-def windowed_jacobian(model: WindowedMLP, base: Callable[[jax.Array], jax.Array] | None = None):
+def windowed_jacobian(model: WindowedMLP, base: Callable[[jax.Array], jax.Array] | None = None,
+                      base_jacobian: Callable[[jax.Array], jax.Array] | None = None):
     r"""The exact Jacobian of ``as_plant(model, base)`` as a function ``u -> F``
     ``(N·m, N·m_u)``, built from the MLP's per-sample derivatives with respect to its own
     window instead of ``N·m_u`` forward passes over the whole trajectory:
@@ -97,7 +98,8 @@ def windowed_jacobian(model: WindowedMLP, base: Callable[[jax.Array], jax.Array]
 
     with :math:`A_l(t)` the derivative of the MLP's output at ``t`` by its feature
     :math:`u(t) - u(t - l)` (:math:`A_0`: by :math:`u(t)`). Pass it to
-    :class:`jaxilc.SQPILC` as ``jacobian=``. ``base`` is differentiated with ``jax.jacfwd``.
+    :class:`jaxilc.SQPILC` as ``jacobian=``. ``base`` is differentiated by ``base_jacobian``
+    (``u -> (N·m, N·m_u)``, e.g. :meth:`LiftedLinear.jacobian`) or else ``jax.jacfwd``.
     """
     graphdef, state = nnx.split(model)
     W = model.window
@@ -113,7 +115,9 @@ def windowed_jacobian(model: WindowedMLP, base: Callable[[jax.Array], jax.Array]
         cols = jnp.maximum(rows[:, None] - jnp.arange(1, W)[None, :], 0)
         J = jnp.zeros((N, N, m, m_u), A.dtype).at[rows[:, None], cols].add(-A_lag)
         J = J.at[rows, rows].add(A_now).transpose(0, 2, 1, 3).reshape(N * m, N * m_u)
-        if base is not None:
+        if base_jacobian is not None:
+            J = J + base_jacobian(u)
+        elif base is not None:
             J = J + jax.jacfwd(base)(u).reshape(N * m, N * m_u)
         return J
 

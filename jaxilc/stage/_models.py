@@ -152,8 +152,8 @@ def load_model(name: str, directory: str | Path | None = None):
 def _jacobian(name: str, directory: Path):
     lm = read_lm(directory / "lm.npz")
     if name == "lm":
-        return lambda u: jax.jacfwd(lm)(u).reshape(u.size, u.size)
-    return windowed_jacobian(read_mlp(directory / f"{name}.npz"), base=lm)
+        return lm.jacobian
+    return windowed_jacobian(read_mlp(directory / f"{name}.npz"), base=lm, base_jacobian=lm.jacobian)
 
 
 def load_jacobian(name: str, directory: str | Path | None = None):
