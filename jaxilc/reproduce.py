@@ -139,13 +139,17 @@ def _findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid:
     c = np.asarray(grid["c"])
     first, last = np.asarray(grid["first"]), np.asarray(grid["last"])
     mid = (c >= 0.3 - 1e-9) & (c <= 0.6 + 1e-9)
-    if mid.any():
-        ok = bool(np.any((first[mid] <= 1.25 * first.min()) & (last[mid] <= 1.25 * last.min())))
-        evidence = (f"median rms after {grid['k_first']} / {grid['k_last']} iterations: "
-                    + ", ".join(f"c={ci:.1f}: {a * 1e6:.2f}/{b * 1e6:.2f} um" for ci, a, b in zip(c, first, last))
-                    + "; reproduced when some c in [0.3, 0.6] is within 25 % of the best c at both")
+    table = ", ".join(f"c={ci:.1f}: {a * 1e6:.2f}/{b * 1e6:.2f} um" for ci, a, b in zip(c, first, last))
+    if mid.any() and (c < 0.3 - 1e-9).any() and (c > 0.6 + 1e-9).any():
+        good = (first <= 1.02 * first.min()) & (last <= 1.02 * last.min())  # within 2 % of the best at both
+        low_loses, high_loses = not good[c < 0.3 - 1e-9].all(), not good[c > 0.6 + 1e-9].all()
+        ok = bool(good[mid].any() and low_loses and high_loses)
+        evidence = (f"median rms after {grid['k_first']} / {grid['k_last']} iterations: {table}; reproduced when "
+                    "some c in [0.3, 0.6] is within 2 % of the best c at both while some smaller and some larger "
+                    f"c are not (mid c good: {bool(good[mid].any())}, smaller c worse: {low_loses}, "
+                    f"larger c worse: {high_loses})")
     else:
-        ok, evidence = False, f"no c in [0.3, 0.6] in the grid {c.tolist()}"
+        ok, evidence = False, f"the grid {c.tolist()} needs exponents below 0.3, in [0.3, 0.6] and above 0.6"
     findings.append({"finding": "c between about 0.3 and 0.6 decreases fast without hurting the steady state",
                      "reproduced": ok, "evidence": evidence})
     return findings

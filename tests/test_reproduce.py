@@ -52,12 +52,12 @@ def test_existing_results_are_not_overwritten_without_force(quick_run, capsys):
 @pytest.mark.parametrize(
     "flags,message",
     [
-        (["--realizations", "-3"], "positive integer"),
+        (["--realizations=-3"], "positive integer"),
         (["--iterations", "0"], "positive integer"),
         (["--c", "1.5"], "(0, 1]"),
         (["--c-grid", "0.2", "0"], "(0, 1]"),
         (["--truth", "nl3"], "invalid choice"),
-        (["--noise-std", "-1e-6"], "non-negative"),
+        (["--noise-std=-1e-6"], "non-negative"),
     ],
 )
 def test_invalid_flags_are_refused_before_any_work(tmp_path, capsys, flags, message):
@@ -74,3 +74,21 @@ def test_truth_stage_smoke(tmp_path):
     assert all((tmp_path / name).stat().st_size > 5000 for name in reproduce.FIGURES)
     curves = results["studies"]["error_vs_iteration_init_xi"]
     assert all(np.all(np.isfinite(c["median"])) for c in curves.values())
+
+
+def test_findings_follow_the_figures():
+    K = np.arange(11)
+    fast, slow = 1e-4 * (0.5 ** K + 0.2), 1e-4 * (0.8 ** K + 0.25)
+    curves = {"LM": {"median": fast}, "NL1": {"median": slow}}
+    finals = {"constant_velocity": 2.0e-5, "time_optimal": 3.0e-5, "refined": 2.1e-5}
+    spreads = {"constant_velocity": (1.9e-5, 2.1e-5), "time_optimal": (2.9e-5, 3.1e-5), "refined": (2e-5, 2.2e-5)}
+    grid = {"c": [0.1, 0.5, 1.0], "first": [1.0, 1.01, 3.0], "last": [1.5, 1.0, 2.0], "k_first": 10, "k_last": 50}
+    found = {f["finding"]: f["reproduced"] for f in reproduce._findings(curves, finals, spreads, grid)}
+    assert list(found.values()) == [True, True, True, True, True]
+    # the other way round: NL1 lower and faster, initialisations alike, mid c slow
+    curves = {"LM": {"median": slow}, "NL1": {"median": fast}}
+    finals = dict.fromkeys(finals, 2.0e-5)
+    spreads = dict.fromkeys(spreads, (1.9e-5, 2.1e-5))
+    grid = grid | {"first": [1.0, 2.0, 3.0], "last": [1.0, 1.0, 2.0]}
+    found = [f["reproduced"] for f in reproduce._findings(curves, finals, spreads, grid)]
+    assert found == [True, False, False, False, False]

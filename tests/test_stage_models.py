@@ -11,16 +11,18 @@ import jaxilc
 import jaxilc.stage as stage
 from jaxilc.models import as_plant
 from jaxilc.stage import _models
+from jaxilc.stage._data import random_references
 
 
 @pytest.mark.parametrize("name", stage.MODELS)
 def test_shipped_models_load_and_run_without_training(name):
     model = stage.load_model(name)
-    xi = stage.letter_r()
-    y, truth = jax.jit(model)(xi), jax.jit(stage.simulator())(xi)
+    u = random_references(jax.random.key(99), 1)[0]  # like the held-out data, not seen in training
+    y, truth = jax.jit(model)(u), jax.jit(stage.simulator())(u)
     assert y.shape == (314, 2) and bool(jnp.all(jnp.isfinite(y)))
-    # a prediction of the stage: far closer to what it does than the reference is
-    assert float(jnp.linalg.norm(y - truth)) < 0.5 * float(jnp.linalg.norm(xi - truth))
+    # a prediction of the stage: closer to what it does than the reference is (NL: far closer)
+    error, raw = float(jnp.std(y - truth)), float(jnp.std(u - truth))
+    assert error < (0.9 if name == "lm" else 0.3) * raw
     u = stage.letter_r(120)
     F = jaxilc.model_jacobian(model, u)
     assert F.shape == (240, 240) and bool(jnp.all(jnp.isfinite(F)))

@@ -46,7 +46,8 @@ The reference is a time re-parametrisation :math:`u_k = \xi(s_k)` of the path po
 Cost: :math:`O(P^2)` memory for the caps, a few plans per round; well under a second for
 the letter with the jitted simulator as model. For the stage's limits a lap of the letter
 'r' needs about 410-430 samples (the rest-to-rest moves between its nine sharp corners alone
-need more than 314 at :math:`a_{max}`), so ``n`` must be larger than the 314 of the paper.
+need more than 314 at :math:`a_{max}`), so :func:`jaxilc.stage.initial_input` rounds the
+corners first (:func:`jaxilc.stage._inputs.round_corners`) to fit the paper's 314.
 """
 
 from __future__ import annotations
