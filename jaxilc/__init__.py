@@ -7,8 +7,8 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from jaxilc._policy import ILCState as ILCState  # noqa: E402
 from jaxilc._policy import SQPILC as SQPILC  # noqa: E402
+from jaxilc._policy import ILCState as ILCState  # noqa: E402
 from jaxilc._policy import StepInfo as StepInfo  # noqa: E402
 from jaxilc._policy import model_jacobian as model_jacobian  # noqa: E402
 from jaxilc._problem import TrackingProblem as TrackingProblem  # noqa: E402

@@ -62,10 +62,17 @@ def make_dataset(seed: int, count: int, n: int = 314, *, noise_std: float = 1e-6
     return Dataset(u, y)
 
 
+SPLITS = ("train", "validation", "test")
+
+
+def split(name: str, seed: int = 0, size: int = 40, n: int = 314, **kwargs) -> Dataset:
+    """One of the disjoint, seeded :data:`SPLITS` (``kwargs`` go to :func:`make_dataset`)."""
+    return make_dataset(seed * len(SPLITS) + SPLITS.index(name), size, n, **kwargs)
+
+
 def splits(seed: int = 0, sizes=(160, 40, 40), n: int = 314, **kwargs) -> dict[str, Dataset]:
     """Disjoint, seeded train / validation / test sets."""
-    names = ("train", "validation", "test")
-    return {name: make_dataset(seed * 3 + i, size, n, **kwargs) for i, (name, size) in enumerate(zip(names, sizes))}
+    return {name: split(name, seed, size, n, **kwargs) for name, size in zip(SPLITS, sizes)}
 
 
 def max_acceleration(u) -> np.ndarray:

@@ -11,8 +11,6 @@ import numpy as np
 INITIAL_INPUTS = ("constant_velocity", "time_optimal", "refined")
 REFINE_ITERATIONS = 15  #: full SQP steps of the offline refinement on NL1
 CONTOUR_TOLERANCE = 20e-6  #: the time-optimal planner's goal for LM's predicted contour error, m
-
-
 ROUNDING_WIDTHS = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)  #: tried in turn, path samples
 
 
@@ -58,18 +56,16 @@ def initial_input(kind: str, n: int = 314) -> jax.Array:
 @functools.lru_cache(maxsize=None)
 def _initial_input(kind: str, n: int) -> jax.Array:
     import jaxilc
-    from jaxilc.stage import letter_r, load_jacobian, load_model, problem
-    from jaxilc.stage import _models
+    from jaxilc.stage import _models, letter_r, load_jacobian, load_model, problem
     from jaxilc.stage._planner import time_optimal
 
     if kind == "constant_velocity":
         return letter_r(n)
     prob = problem(n)
     if kind == "time_optimal":
-        lm = load_model("lm")
-        H, c = _models.read_lm(_models.WEIGHTS_DIR / "lm.npz")
-        static = jnp.sum(H, axis=0)  # the response to an input held still
-        dynamic = jax.jit(lambda u: u + lm(u) - (u @ static.T + c[None, :]))
+        lm = _models.read_lm(_models.WEIGHTS_DIR / "lm.npz")
+        static = jnp.sum(lm.H, axis=0)  # the response to an input held still
+        dynamic = jax.jit(lambda u: u + lm(u) - (u @ static.T + lm.c[None, :]))
         limits = dict(dt=prob.dt, v_max=float(prob.v_max), a_max=float(prob.a_max), j_max=float(prob.j_max))
         for width in ROUNDING_WIDTHS:
             try:

@@ -26,7 +26,14 @@ import numpy as np
 import optax
 from flax import nnx
 
-from jaxilc.models import LiftedLinear, WindowedMLP, as_plant, fit, fit_lifted_linear, windowed_jacobian
+from jaxilc.models import (
+    LiftedLinear,
+    WindowedMLP,
+    as_plant,
+    fit,
+    fit_lifted_linear,
+    windowed_jacobian,
+)
 from jaxilc.stage import _data
 from jaxilc.stage._simulator import checked_plant
 
@@ -171,20 +178,20 @@ def load_mlp(name: str, directory: str | Path | None = None) -> WindowedMLP:
     return read_mlp((Path(directory) if directory is not None else WEIGHTS_DIR) / f"{name}.npz")
 
 
-def test_set(settings: TrainingSettings = TrainingSettings()) -> _data.Dataset:
+def held_out_set(settings: TrainingSettings = TrainingSettings()) -> _data.Dataset:
     """The held-out trajectories (acceleration ≤ 3 m/s²) and the simulator's noiseless outputs."""
-    return _data.make_dataset(settings.seed * 3 + 2, settings.sizes[2], noise_std=0.0)
+    return _data.split("test", settings.seed, settings.sizes[2], noise_std=0.0)
 
 
 def sigma_table(directory: str | Path | None = None, settings: TrainingSettings = TrainingSettings()) -> dict:
     """σ, the standard deviation of each model's prediction error against the simulator on
     the held-out trajectories, in micrometres: ``{"lm": …, "nl1": …, "nl2": …}``."""
-    u, y = test_set(settings)
+    u, y = held_out_set(settings)
     return {name: float(jnp.std(jax.jit(jax.vmap(load_model(name, directory)))(u) - y)) * 1e6 for name in MODELS}
 
 
 def train_models(directory: str | Path | None = None, settings: TrainingSettings = TrainingSettings(),
-          progress: bool = True) -> dict:
+                 progress: bool = True) -> dict:
     """Fit LM and train NL1 and NL2 from the seeded data; write their weights to
     ``directory`` (default: the package's). Returns per-model training information."""
     directory = Path(directory) if directory is not None else WEIGHTS_DIR
