@@ -9,11 +9,11 @@ backend switch. matplotlib is imported inside the functions, so ``import jaxilc.
 
 from __future__ import annotations
 
-import os
 import pathlib
-import tempfile
 
 import numpy as np
+
+from jaxilc._files import atomic_write
 
 _DPI = 150
 _BAND_KEYS = ("median", "lo", "hi")
@@ -74,18 +74,8 @@ def _save(fig, path):
     """Lay out ``fig`` and write it to ``path`` via a temporary file and ``os.replace``."""
     path = pathlib.Path(path)
     fig.tight_layout()
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            fig.savefig(f, format="png", dpi=_DPI)
-        os.chmod(tmp, 0o644)  # mkstemp makes the file owner-only
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=_DPI)
     return path
 
 

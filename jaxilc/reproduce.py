@@ -10,14 +10,13 @@ atomically; ``results.json`` is written last, so its presence means the run comp
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from jaxilc._files import atomic_write
 from jaxilc._study import NOISE_STD
 
 TRUTHS = ("nl2", "stage")
@@ -80,15 +79,8 @@ def check_out(out: Path, force: bool) -> None:
 
 def write_json(path: Path, data) -> None:
     """Write ``data`` as JSON atomically (temporary file in the same folder, then rename)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json.tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path, "w") as f:
+        json.dump(data, f, indent=1)
 
 
 def _um(x) -> list:

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import NamedTuple
@@ -26,6 +24,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from jaxilc._files import atomic_write
 from jaxilc.models import (
     LiftedLinear,
     WindowedMLP,
@@ -64,17 +63,10 @@ def _check_name(name) -> str:
 
 # -- files -------------------------------------------------------------------------------
 def _write_npz(path: Path, meta: dict, arrays: dict) -> None:
-    """Write atomically: a temporary file in the same folder, then a rename."""
+    """Write ``meta`` (as JSON) and ``arrays`` to ``path`` atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as f:
+        np.savez(f, meta=np.array(json.dumps(meta)), **arrays)
 
 
 def _read_npz(path: Path, kind: str) -> tuple[dict, dict]:
