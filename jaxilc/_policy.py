@@ -42,19 +42,32 @@ from jaxilc._qp import (
     unscale_solution,
 )
 from jaxilc._schedules import as_schedule, power_decay
-from jaxilc._solver import Status, as_solver, solve_qp
+from jaxilc._solver import Bands, QPSolver, Setup, Status, as_solver, setup, solve_qp
 
 Plant = Callable[[jax.Array], jax.Array]
 
 
+class KeptQP(NamedTuple):
+    r"""What a constant Jacobian fixes for a whole run: ``F``, the condensed Hessian
+    :math:`P = R + F^\top Q F`, the rows ``C`` and, for the active-set backend, its
+    ``Setup`` (:math:`P^{-1}`, row norms). Only ``q`` and the bounds change between QPs."""
+
+    F: jax.Array
+    P: jax.Array
+    C: jax.Array
+    setup: Setup | None
+
+
 class ILCState(NamedTuple):
-    """Policy state: ``u`` ``(N, m_u)``, ``p`` ``(N, m)``, multipliers, steps taken ``k``."""
+    """Policy state: ``u`` ``(N, m_u)``, ``p`` ``(N, m)``, multipliers, steps taken ``k``;
+    ``kept`` is the QP data a constant Jacobian fixes (``None`` when it changes)."""
 
     u: jax.Array
     p: jax.Array
     lam: jax.Array
     sigma: jax.Array
     k: jax.Array
+    kept: KeptQP | None = None
 
 
 class StepInfo(NamedTuple):
@@ -93,10 +106,17 @@ class SQPILC:
             (:math:`\nabla^2_u(\lambda^\top f_{model})` through JAX, PSD-projected).
         formulation: ``"condensed"`` (default; Δp eliminated, faster) or ``"full"``
             (the paper's variables ``(Δu, Δp)``).
-        solver: a :class:`QPSolver` or a backend name (``"proxsuite"``, ``"proxqp"``, …).
+        solver: a :class:`QPSolver` or a backend name (``"active_set"``, ``"proxsuite"``,
+            ``"proxqp"``, …). Default: ``"active_set"`` for the condensed form (measured
+            fastest, exact to round-off; see docs/engine.md), ``"proxsuite"`` for the full
+            form, whose Hessian ``diag(R, Q)`` is singular.
         tol: :func:`jaxilc.run` freezes a run once ``||Δz*|| < tol`` (0: never).
-        jacobian: ``"fwd"`` (``jax.jacfwd``), ``"rev"`` (``jax.jacrev``) or a function
-            ``u -> F`` (e.g. a constant matrix for a linear model).
+        jacobian: ``"fwd"`` (``jax.jacfwd``), ``"rev"`` (``jax.jacrev``), a function
+            ``u -> F``, or an ``(N·m, N·m_u)`` array (a constant Jacobian).
+        constant_jacobian: the model is affine in ``u`` (a lifted linear model): its
+            Jacobian is evaluated once, at the first input, and the QP's Hessian, rows and
+            factorisation are set up once per run (:class:`KeptQP` in the state) instead
+            of once per QP. Implied by an array ``jacobian``.
 
     One experiment at a time::
 
@@ -117,9 +137,10 @@ class SQPILC:
         step_size=None,
         hessian: str = "zero",
         formulation: str = "condensed",
-        solver="proxsuite",
+        solver=None,
         tol: float = 0.0,
         jacobian="fwd",
+        constant_jacobian: bool = False,
     ):
         if not isinstance(problem, TrackingProblem):
             raise ValueError(f"problem must be a TrackingProblem, got {type(problem).__name__}")
@@ -129,8 +150,34 @@ class SQPILC:
             raise ValueError(f"hessian must be 'zero' or 'exact', got {hessian!r}")
         if formulation not in ("condensed", "full"):
             raise ValueError(f"formulation must be 'condensed' or 'full', got {formulation!r}")
-        if not (callable(jacobian) or jacobian in ("fwd", "rev")):
-            raise ValueError(f"jacobian must be 'fwd', 'rev' or a function, got {jacobian!r}")
+        if not isinstance(constant_jacobian, bool):
+            raise ValueError(f"constant_jacobian must be a bool, got {constant_jacobian!r}")
+        if not (callable(jacobian) or isinstance(jacobian, str)):
+            jacobian = as_array(jacobian, "jacobian", ndim=2)
+            N, m = problem.n_samples, problem.n_outputs
+            if jacobian.shape[0] != N * m or jacobian.shape[1] % N:
+                raise ValueError(
+                    f"jacobian has shape {jacobian.shape} but the problem needs ({N * m}, N·m_u)"
+                )
+            constant_jacobian = True
+        elif not (callable(jacobian) or jacobian in ("fwd", "rev")):
+            raise ValueError(
+                f"jacobian must be 'fwd', 'rev', a function or an array, got {jacobian!r}"
+            )
+        if constant_jacobian and hessian == "exact":
+            raise ValueError(
+                "hessian='exact' with a constant Jacobian: an affine model has no curvature; "
+                "use hessian='zero'"
+            )
+        if solver is None:
+            solver = QPSolver() if formulation == "condensed" else QPSolver(backend="proxsuite")
+        solver = as_solver(solver)
+        if solver.in_xla and formulation == "full":
+            raise ValueError(
+                f"solver {solver.backend!r} needs a positive definite Hessian, and the full "
+                "form's diag(R, Q) is singular: use formulation='condensed' or a host backend "
+                "such as 'proxsuite'"
+            )
         tol = as_array(tol, "tol", ndim=0)
         check_nonnegative(tol, "tol")
         self.problem = problem
@@ -138,10 +185,12 @@ class SQPILC:
         self.step_size = as_schedule(power_decay(1.0, 0.5) if step_size is None else step_size)
         self.hessian = hessian
         self.formulation = formulation
-        self.solver = as_solver(solver)
+        self.solver = solver
         self.tol = tol
         self.jacobian = jacobian
-        self._step_jit = jax.jit(self._step)
+        self.constant_jacobian = constant_jacobian
+        # the kept QP data goes in but not out: returning it would copy it every step
+        self._step_jit = jax.jit(self._step_without_kept)
 
     # -- checks ----------------------------------------------------------------------------
     def check_input(self, u, name: str = "u0") -> jax.Array:
@@ -177,7 +226,28 @@ class SQPILC:
             lam=jnp.zeros(y0.size),
             sigma=jnp.zeros(self._n_rows(u0.shape[1])),
             k=jnp.zeros((), jnp.int32),
+            kept=self._keep(u0) if self.constant_jacobian else None,
         )
+
+    def _jacobian_at(self, u: jax.Array) -> jax.Array:
+        if callable(self.jacobian):
+            return self.jacobian(u)
+        if isinstance(self.jacobian, str):
+            return model_jacobian(self.model, u, self.jacobian)
+        return self.jacobian
+
+    def _keep(self, u0: jax.Array) -> KeptQP:
+        F = self._jacobian_at(u0)
+        R, _ = self.problem.cost_hessian(u0.shape[1])
+        if self.formulation == "full":
+            return KeptQP(F, None, None, None)
+        qp = build_condensed(self.problem, u0, self.problem.target, self.problem.target, F, R)
+        direct = self.solver.in_xla and not self.solver.scaling
+        return KeptQP(F, qp.P, qp.C, setup(qp, self._bands(u0.shape[1])) if direct else None)
+
+    def _bands(self, m_u: int) -> Bands:
+        """The condensed QP's leading rows: the v/a/j difference operators."""
+        return Bands(tuple(order for order, _ in self.problem.limits()), m_u, self.problem.dt)
 
     def input(self, state: ILCState) -> jax.Array:
         """The input to apply in the next experiment."""
@@ -187,7 +257,13 @@ class SQPILC:
         """One SQP-ILC update from measurement ``y`` of ``input(state)`` (jitted)."""
         y = jnp.asarray(y, jnp.float64)
         check_shape(y.shape, state.p.shape, "y", "the target")
-        return self._step_jit(state, y)
+        new, info = self._step_jit(state, y)
+        return new._replace(kept=state.kept), info
+
+    def _step_without_kept(self, state, y):
+        # the kept QP data goes in but not out: returning it would copy it every step
+        new, info = self._step(state, y)
+        return new._replace(kept=None), info
 
     def _hessian_u(self, u: jax.Array, lam: jax.Array) -> jax.Array:
         R, _ = self.problem.cost_hessian(u.shape[1])
@@ -209,34 +285,53 @@ class SQPILC:
             z_box = z_box.at[n_u:].set(state.sigma[n_lim:])
         return QPSolution(jnp.zeros(n_u + state.p.size), state.lam, state.sigma[:n_lim], z_box)
 
-    def solve_subproblem(
-        self, state: ILCState, y: jax.Array, solver=None
-    ) -> tuple[Step, jax.Array, jax.Array]:
-        """The QP step ``(Δu, Δp, λ*, σ*)`` at ``state`` for measurement ``y``, with status
-        and solver iterations; ``solver`` overrides the policy's (e.g. to compare backends)."""
-        solver = self.solver if solver is None else as_solver(solver)
+    def build_subproblem(self, state: ILCState, y: jax.Array):
+        """The QP (qp-2) at ``state`` for measurement ``y`` and the Jacobian it used; with a
+        kept setup only ``q`` and the bounds are new."""
         u, p = state.u, state.p
-        F = self.jacobian(u) if callable(self.jacobian) else model_jacobian(self.model, u, self.jacobian)
+        kept = state.kept
+        F = self._jacobian_at(u) if kept is None else kept.F
         R = self._hessian_u(u, state.lam)
         build = build_condensed if self.formulation == "condensed" else build_full
         qp = build(self.problem, u, p, y, F, R)
+        if kept is not None and self.formulation == "condensed":
+            qp = qp._replace(P=kept.P, C=kept.C)  # the builder's own P and C are dead code
+        return qp, F
+
+    def solve_subproblem(
+        self, state: ILCState, y: jax.Array, solver=None, active=None
+    ) -> tuple[Step, jax.Array, jax.Array]:
+        """The QP step ``(Δu, Δp, λ*, σ*)`` at ``state`` for measurement ``y``, with status
+        and solver iterations; ``solver`` overrides the policy's (e.g. to compare backends);
+        where ``active`` is False no QP is solved (a converged member of a batch)."""
+        solver = self.solver if solver is None else as_solver(solver)
+        if solver.in_xla and self.formulation == "full":
+            raise ValueError(f"solver {solver.backend!r} cannot solve the full form (singular P)")
+        u, p = state.u, state.p
+        qp, F = self.build_subproblem(state, y)
         warm = self._warm(state, u.size)
         if solver.scaling:
             qp_s, scaling = ruiz_equilibrate(qp)
-            sol, status, iters = solve_qp(qp_s, solver, scale_solution(warm, scaling))
+            sol, status, iters = solve_qp(qp_s, solver, scale_solution(warm, scaling), active=active)
             sol = unscale_solution(sol, scaling)
+        elif solver.in_xla:
+            kept = state.kept
+            sol, status, iters = solve_qp(
+                qp, solver, warm, kept=None if kept is None else kept.setup,
+                bands=self._bands(u.shape[1]), active=active,
+            )
         else:
-            sol, status, iters = solve_qp(qp, solver, warm)
+            sol, status, iters = solve_qp(qp, solver, warm, active=active)
         if self.formulation == "condensed":
             step = step_from_condensed(self.problem, sol, u, p, y, F)
         else:
             step = step_from_full(self.problem, sol, u.size)
         return step, status, iters
 
-    def _step(self, state: ILCState, y: jax.Array) -> tuple[ILCState, StepInfo]:
+    def _step(self, state: ILCState, y: jax.Array, active=None) -> tuple[ILCState, StepInfo]:
         measured = jnp.all(jnp.isfinite(y))
         y = jnp.where(measured, y, state.p)
-        step, status, iters = self.solve_subproblem(state, y)
+        step, status, iters = self.solve_subproblem(state, y, active=active)
         status = jnp.where(measured, status, jnp.int32(Status.BAD_MEASUREMENT))
         ok = status == Status.SOLVED
         keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731  (a failed step never enters)
@@ -248,6 +343,7 @@ class SQPILC:
             lam=keep(step.lam, state.lam),
             sigma=keep(step.sigma, state.sigma),
             k=state.k + ok.astype(state.k.dtype),
+            kept=state.kept,
         )
         norm = jnp.sqrt(jnp.sum(du**2) + jnp.sum(dp**2))
         return state, StepInfo(du, dp, norm, eta, status, iters)

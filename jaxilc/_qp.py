@@ -80,7 +80,7 @@ def _limit_rows(problem: TrackingProblem, u: jax.Array):
     for order, lim in problem.limits():
         G = jnp.asarray(problem.difference_operator(order, m_u))
         bound = jnp.broadcast_to(lim, (N - order, m_u)).ravel()
-        d = G @ u.ravel()
+        d = problem.difference(u, order).ravel()  # = G @ vec(u), in O(N)
         blocks.append(G)
         lows.append(-bound - d)
         highs.append(bound - d)

@@ -87,8 +87,8 @@ def run(
     def iteration(carry, k):
         state, y, done = carry
 
-        def take_step(state):
-            return policy._step(state, y)
+        def take_step(state):  # under vmap both branches run: converged members skip the QP
+            return policy._step(state, y, active=~done)
 
         def frozen(state):
             zero = jnp.zeros((), jnp.float64)

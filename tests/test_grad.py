@@ -9,7 +9,7 @@ import jaxilc
 from jaxilc.demo import servo_plant
 
 K = 3
-SOLVER = jaxilc.QPSolver(eps_abs=1e-12)
+SOLVERS = {"condensed": jaxilc.QPSolver(), "full": jaxilc.QPSolver("proxsuite", eps_abs=1e-12)}
 
 
 def _fd(f, x, h):
@@ -25,7 +25,7 @@ def setting(nonlinear_system):
 
 def final_rms(problem, plant, model, *, eta0=0.7, c=0.5, qa=1e6, u0=None, formulation="condensed"):
     prob = jaxilc.TrackingProblem(problem.target, problem.dt, Qa=qa, Ra=1e-2, a_max=problem.a_max, j_max=problem.j_max)
-    policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(eta0, c), solver=SOLVER, formulation=formulation)
+    policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(eta0, c), solver=SOLVERS[formulation], formulation=formulation)
     u0 = prob.target if u0 is None else u0
     return jaxilc.run(policy, plant, u0, K).rms[-1]
 

@@ -1,0 +1,312 @@
+r"""Dense QP solves from jitted JAX code, one backend a file behind one interface.
+
+Backends:
+
+- ``"active_set"`` (default, :mod:`._active_set`): a dual active-set method written in JAX.
+  It runs inside XLA, so ``jax.vmap`` batches it as array operations and a GPU can run it;
+  it takes a kept set-up (:func:`setup`: P's inverse, row norms), banded rows and a hot start.
+- ``"proxsuite"`` (reference, :mod:`._proxsuite`) and any qpsolvers backend
+  (:mod:`._qpsolvers`): on the host through ``jax.pure_callback`` with
+  ``vmap_method="expand_dims"``, so a vmapped batch reaches **one** host call. A member
+  that raises or returns non-finite values fails alone (``Status.SOLVER_ERROR``).
+
+Every backend is differentiable through the same ``jax.custom_vjp``: the backward pass
+differentiates the KKT conditions at the solution, active set read off the multipliers,
+
+.. math::
+
+    \begin{bmatrix} P & A^\top & G_\mathcal{A}^\top \\ A & 0 & 0 \\ G_\mathcal{A} & 0 & 0\end{bmatrix}
+    \begin{bmatrix} dx \\ dy \\ dz_\mathcal{A}\end{bmatrix} =
+    -\begin{bmatrix} dP\,x + dq + dA^\top y + dG_\mathcal{A}^\top z_\mathcal{A} \\
+    dA\,x - db \\ dG_\mathcal{A} x - d\beta_\mathcal{A}\end{bmatrix}
+
+(``G`` stacks the rows ``C`` and the box, :math:`\beta` the active bound), solved in JAX.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxilc._qp import QP, QPSolution
+from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
+from jaxilc._solver._active_set import Bands, Setup, setup
+from jaxilc._solver._status import Status
+
+__all__ = ["Bands", "QPSolver", "Setup", "Status", "as_solver", "setup", "solve_qp"]
+
+_XLA_BACKENDS = ("active_set",)
+_DEFAULT_TOL = {"active_set": 1e-11}
+
+
+@dataclasses.dataclass(frozen=True)
+class QPSolver:
+    """Settings of the QP solve (hashable; static under jit).
+
+    Args:
+        backend: ``"active_set"`` (default: the dual active-set method in JAX, exact to
+            round-off, needs a positive definite Hessian), ``"proxsuite"`` for ProxSuite's
+            own dense API (the reference: warm start, native two-sided rows and box,
+            ``solve_in_parallel`` for batches), or any qpsolvers backend name
+            (``"proxqp"``, ``"clarabel"``, ``"osqp"``, ...) for comparison.
+        eps_abs, eps_rel: stopping tolerances. For ProxSuite and qpsolvers backends: on the
+            residuals of the (scaled) problem, default ``eps_abs = 1e-12`` (at N = 314,
+            1e-9 left a relative error of 3e-6 in Δu against Clarabel, 1e-12 leaves 2e-9).
+            For ``"active_set"``: a row counts as violated beyond
+            ``eps_abs·(‖x‖ + |bound|)`` on unit-norm rows, default 1e-11; ``eps_rel`` unused.
+        max_iter: iteration limit; reaching it is reported as ``Status.MAX_ITER``.
+        warm_start: start from the previous iteration's multipliers. For ``"active_set"``
+            (default on) the previous active set is the starting guess, pruned to a dual
+            feasible one: the answer does not depend on it. For ProxSuite (default off;
+            single box-free QPs only) it saved ~25% of the iterations on the tests'
+            problems but left errors of 1e-9 m in u where a cold start gives 1e-13.
+        scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`).
+            Default: on for the host backends (first-order and interior methods need it),
+            off for ``"active_set"``, which normalises its rows itself and whose linear
+            algebra does not depend on the column scaling.
+        proxsuite_preconditioner: let ProxSuite run its own Ruiz preconditioner too. Off
+            by default when ``scaling`` is on: the problem is already equilibrated and
+            ProxSuite's C++ pass cost more than the solve itself (≈80 ms at N = 314).
+        max_active: ``"active_set"`` only: slots for the active set (default
+            ``max(128, n/4)``, at most ``n``). A QP with more active rows is reported as
+            ``Status.SOLVER_ERROR``; raise it for problems where most limits bind.
+        num_threads: threads for a batched ProxSuite solve (default: every core; XLA is
+            idle while the callback runs).
+        options: extra keyword arguments for a qpsolvers backend.
+    """
+
+    backend: str = "active_set"
+    eps_abs: float | None = None
+    eps_rel: float = 0.0
+    max_iter: int = 10_000
+    warm_start: bool | None = None
+    scaling: bool | None = None
+    proxsuite_preconditioner: bool | None = None
+    max_active: int | None = None
+    num_threads: int | None = None
+    options: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self):
+        xla = self.backend in _XLA_BACKENDS
+        if self.scaling is None:
+            object.__setattr__(self, "scaling", not xla)
+        if self.warm_start is None:
+            object.__setattr__(self, "warm_start", xla)
+        if self.proxsuite_preconditioner is None:
+            object.__setattr__(self, "proxsuite_preconditioner", not self.scaling)
+        if not xla and self.backend != "proxsuite":
+            import qpsolvers
+
+            if self.backend not in qpsolvers.available_solvers:
+                raise ValueError(
+                    f"solver backend {self.backend!r} is not available; choose one of "
+                    f"{[*_XLA_BACKENDS, 'proxsuite']} or of qpsolvers' "
+                    f"{sorted(qpsolvers.available_solvers)}"
+                )
+        eps = self.tolerance
+        if not (eps >= 0 and self.eps_rel >= 0 and eps + self.eps_rel > 0):
+            raise ValueError("solver eps_abs/eps_rel must be non-negative and not both zero")
+        if self.max_active is not None and (
+            isinstance(self.max_active, bool) or not isinstance(self.max_active, int)
+            or self.max_active < 1
+        ):
+            raise ValueError(f"solver max_active must be a positive int, got {self.max_active!r}")
+        if isinstance(self.max_iter, bool) or int(self.max_iter) < 1:
+            raise ValueError(f"solver max_iter must be a positive int, got {self.max_iter}")
+
+    @property
+    def tolerance(self) -> float:
+        """``eps_abs``, or the backend's default when it was not given."""
+        return _DEFAULT_TOL.get(self.backend, 1e-12) if self.eps_abs is None else self.eps_abs
+
+    @property
+    def in_xla(self) -> bool:
+        """Whether the backend runs inside XLA (no host callback)."""
+        return self.backend in _XLA_BACKENDS
+
+
+def as_solver(solver) -> QPSolver:
+    """A :class:`QPSolver` from a ``QPSolver`` or a backend name."""
+    if isinstance(solver, QPSolver):
+        return solver
+    if isinstance(solver, str):
+        return QPSolver(backend=solver)
+    raise ValueError(f"solver must be a backend name or a QPSolver, got {solver!r}")
+
+
+# -- host backends -------------------------------------------------------------------------
+
+_QP_NDIM = QP(2, 1, 2, 1, 2, 1, 1, 1, 1)
+_SOL_NDIM = QPSolution(1, 1, 1, 1)
+
+
+def _nan_like(warm: QPSolution) -> QPSolution:
+    return QPSolution(*(np.full_like(a, np.nan) for a in warm))
+
+
+def _host_solve(cfg: QPSolver, qp: QP, warm: QPSolution, active):
+    """Solve every active problem of a (possibly batched, ``expand_dims``-style) stack."""
+    qp = QP(*(np.asarray(a, dtype=np.float64) for a in qp))
+    warm = QPSolution(*(np.asarray(a, dtype=np.float64) for a in warm))
+    active = np.asarray(active)
+    leads = [a.shape[: a.ndim - k] for a, k in zip((*qp, *warm), (*_QP_NDIM, *_SOL_NDIM))]
+    batch = np.broadcast_shapes(*leads, active.shape)
+    size = int(np.prod(batch, dtype=int))
+
+    def flat(a, k):
+        base = a.shape[a.ndim - k :]
+        return np.broadcast_to(a, batch + base).reshape((size,) + base)
+
+    qps = QP(*(flat(a, k) for a, k in zip(qp, _QP_NDIM)))
+    warms = QPSolution(*(flat(a, k) for a, k in zip(warm, _SOL_NDIM)))
+    wanted = np.broadcast_to(active, batch).reshape(size)
+    todo = [i for i in range(size) if wanted[i]]
+    problems = [QP(*(a[i] for a in qps)) for i in todo]
+    guesses = [QPSolution(*(a[i] for a in warms)) for i in todo]
+    solve = _proxsuite.solve if cfg.backend == "proxsuite" else _qpsolvers.solve
+    results = [(QPSolution(*(np.zeros_like(a[0]) for a in warms)), Status.SOLVED, 0)] * size
+    try:
+        solved = solve(problems, guesses, cfg)
+    except Exception:  # noqa: BLE001  (one bad member must not kill the batch: retry alone)
+        solved = []
+        for p, g in zip(problems, guesses):
+            try:
+                solved.extend(solve([p], [g], cfg))
+            except Exception:  # noqa: BLE001
+                solved.append((_nan_like(g), Status.SOLVER_ERROR, 0))
+    for i, r in zip(todo, solved):
+        results[i] = r
+    stacked = QPSolution(
+        *(
+            np.stack([getattr(r[0], f) for r in results]).reshape(batch + getattr(warms, f).shape[1:])
+            for f in QPSolution._fields
+        )
+    )
+    status = np.array([int(r[1]) for r in results], dtype=np.int32).reshape(batch)
+    iters = np.array([int(r[2]) for r in results], dtype=np.int32).reshape(batch)
+    return stacked, status, iters
+
+
+def _callback(cfg: QPSolver, qp: QP, warm: QPSolution, active):
+    shapes = (
+        QPSolution(*(jax.ShapeDtypeStruct(a.shape, jnp.float64) for a in warm)),
+        jax.ShapeDtypeStruct((), jnp.int32),
+        jax.ShapeDtypeStruct((), jnp.int32),
+    )
+    return jax.pure_callback(
+        lambda q, w, a: _host_solve(cfg, q, w, a), shapes, qp, warm, active,
+        vmap_method="expand_dims",
+    )
+
+
+def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active):
+    n_eq, m = qp.b.shape[0], qp.l.shape[0]
+    kept = setup(qp, bands) if kept is None else kept
+    warm_z = jnp.concatenate([warm.y, warm.z, warm.z_box])
+    if not cfg.warm_start:
+        warm_z = jnp.zeros_like(warm_z)
+    x, z, code, iters = _active_set.solve(
+        qp, warm_z, kept, active, bands=bands, max_iter=int(cfg.max_iter), rtol=cfg.tolerance,
+        max_active=cfg.max_active,
+    )
+    sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
+    return sol, code, iters
+
+
+# -- differentiable solve ------------------------------------------------------------------
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _solve_diff(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active):
+    if cfg.in_xla:
+        sol, status, iters = _xla_solve(cfg, bands, qp, warm, kept, active)
+    else:
+        sol, status, iters = _callback(cfg, qp, warm, active)
+    return sol, status.astype(jnp.float64), iters.astype(jnp.float64)
+
+
+def _solve_fwd(cfg, bands, qp, warm, kept, active):
+    out = _solve_diff(cfg, bands, qp, warm, kept, active)
+    return out, (qp, out[0])
+
+
+def _solve_bwd(cfg, bands, res, cot):
+    qp, sol = res
+    g = cot[0]
+    n, n_eq, n_in = qp.q.shape[0], qp.b.shape[0], qp.l.shape[0]
+    G = jnp.concatenate([qp.C, jnp.eye(n, dtype=qp.q.dtype)])
+    z = jnp.concatenate([sol.z, sol.z_box])
+    gz = jnp.concatenate([g.z, g.z_box])
+    thresh = 1e-9 * jnp.maximum(1.0, jnp.max(jnp.abs(z), initial=0.0))
+    act = jnp.abs(z) > thresh
+    Ga = jnp.where(act[:, None], G, 0.0)
+    K = jnp.block(
+        [
+            [qp.P, qp.A.T, Ga.T],
+            [qp.A, jnp.zeros((n_eq, n_eq)), jnp.zeros((n_eq, n_in + n))],
+            [Ga, jnp.zeros((n_in + n, n_eq)), jnp.diag(jnp.where(act, 0.0, 1.0))],
+        ]
+    )
+    rhs = jnp.concatenate([g.x, g.y, jnp.where(act, gz, 0.0)])
+    w = jnp.linalg.solve(K, rhs)
+    wx, wy, wz = w[:n], w[n : n + n_eq], w[n + n_eq :]
+    x = sol.x
+    gG = -(jnp.outer(z, wx) + jnp.outer(wz, x))
+    upper = z > 0
+    g_hi = jnp.where(act & upper, wz, 0.0)
+    g_lo = jnp.where(act & ~upper, wz, 0.0)
+    grad_qp = QP(
+        P=-0.5 * (jnp.outer(wx, x) + jnp.outer(x, wx)),
+        q=-wx,
+        A=-(jnp.outer(sol.y, wx) + jnp.outer(wy, x)),
+        b=wy,
+        C=gG[:n_in],
+        l=g_lo[:n_in],
+        u=g_hi[:n_in],
+        lb=g_lo[n_in:],
+        ub=g_hi[n_in:],
+    )
+    # The kept is P's inverse: its influence is P's, already in grad_qp.P.
+    return grad_qp, None, None, None
+
+
+_solve_diff.defvjp(_solve_fwd, _solve_bwd)
+
+
+def solve_qp(
+    qp: QP,
+    solver: QPSolver | str = "active_set",
+    warm: QPSolution | None = None,
+    *,
+    kept: Setup | None = None,
+    bands: Bands | None = None,
+    active=None,
+):
+    """Solve ``qp`` (a :class:`QP` of arrays, maybe vmapped).
+
+    Returns ``(solution, status, iterations)``: a :class:`QPSolution`, a :class:`Status`
+    code (int32) and the solver's iteration count. Differentiable (see module docstring);
+    ``warm`` is a starting guess and carries no gradient. A failed solve is reported in
+    ``status``; its solution must not be used as a step.
+
+    For the ``"active_set"`` backend: ``kept`` is ``keptize(qp.P)`` kept from an
+    earlier QP with the same ``P`` (computed here otherwise), ``bands`` declares banded
+    leading rows of ``C`` (:class:`Bands`). ``active`` (bool, default True) skips the solve
+    where False: the solution is zeros, no solver iteration is spent on it.
+    """
+    cfg = as_solver(solver)
+    if warm is None:
+        warm = QPSolution.zeros_like(qp)
+    warm = jax.lax.stop_gradient(warm)
+    active = jnp.ones((), bool) if active is None else jnp.asarray(active, bool)
+    if kept is not None:
+        kept = jax.lax.stop_gradient(kept)
+    sol, status, iters = _solve_diff(cfg, bands, qp, warm, kept, active)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in sol]))
+    status = jnp.where(finite, status.astype(jnp.int32), jnp.int32(Status.SOLVER_ERROR))
+    return sol, status, iters.astype(jnp.int32)

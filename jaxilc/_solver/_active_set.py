@@ -1,0 +1,336 @@
+r"""A dual active-set QP solver (Goldfarb–Idnani) that runs inside XLA.
+
+For :math:`\min \tfrac12 x^\top P x + q^\top x` with :math:`P \succ 0` and rows
+:math:`lo \le c_i^\top x \le hi` (the equalities, the two-sided rows and the box of a
+:class:`~jaxilc.QP`, each row normalised to :math:`\|c_i\| = 1`). With
+:math:`H = P^{-1}` and an active set :math:`\mathcal A` of signed normals
+:math:`n_j = s_j c_{i_j}` (bounds :math:`\beta_j`), the minimiser over
+:math:`N_\mathcal A^\top x = \beta_\mathcal A` is
+
+.. math::
+
+    x = x_0 - Y\mu, \quad x_0 = -Hq,\quad Y = H N_\mathcal A,\quad
+    S\mu = N_\mathcal A^\top x_0 - \beta_\mathcal A,\quad S = N_\mathcal A^\top H N_\mathcal A,
+
+and :math:`(x, \mu \ge 0)` is dual feasible. Each iteration takes the most violated row
+:math:`p` (violation :math:`v`), moves along :math:`dx = H(n_p - N_\mathcal A r)`,
+:math:`r = S^{-1} N_\mathcal A^\top H n_p`, by :math:`t = \min(v/n_p^\top dx,\ \min_{r_j > 0}
+\mu_j / r_j)`: a full step adds :math:`p`, a partial one drops the blocking row. The dual
+objective rises monotonically; the loop ends when no row is violated (optimal), when a
+violated row cannot be reached (primal infeasible) or at ``max_iter``.
+
+What makes it cheap for ILC:
+
+- :math:`H` is an input: for a linear model it is computed once per run
+  (:func:`setup`), for a changing Jacobian once per QP. An iteration then costs one
+  matrix-vector product with :math:`H`, a Cholesky factorisation of the small
+  :math:`S` (the active set lives in ``k`` fixed slots) and one product with the rows.
+- The leading rows may be declared banded difference operators (:class:`Bands`): their
+  products cost :math:`O(n)`, not :math:`O(n\cdot m)`.
+- Hot start: the previous QP's multipliers give the first active set (rows whose
+  multiplier is negative in the new QP are dropped until the start is dual feasible).
+- The active set lives in ``max_active`` slots (default ``max(128, n/4)``, never more
+  than ``n``): a QP whose active set outgrows them stops with an error status, never
+  with a wrong answer. (Slots that grow in stages, nested loops of 64, 256, … slots,
+  deadlocked XLA's CPU runtime under ``vmap`` inside ``scan`` with jaxlib 0.10.2.)
+
+The final active set is re-solved once and refined with one Newton step on the KKT
+system with :math:`P` itself, so the answer does not carry the inverse's round-off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxilc._qp import QP
+
+# Codes returned by :func:`solve` (mapped onto ``jaxilc.Status`` by the caller).
+SOLVED, MAX_ITER, INFEASIBLE, ERROR = 0, 1, 2, 4
+OVERFLOW = ERROR  # more active rows than slots
+
+
+@dataclasses.dataclass(frozen=True)
+class Bands:
+    r"""Declares that the leading rows of ``C`` are :math:`\mathrm{kron}(D_n, I_{m_u})/dt^n`
+    for each ``n`` in ``orders`` (stacked in that order), so products with them are
+    differences. Static (hashable)."""
+
+    orders: tuple[int, ...]
+    n_inputs: int
+    dt: float
+
+    def n_rows(self, n: int) -> int:
+        N = n // self.n_inputs
+        return sum((N - k) * self.n_inputs for k in self.orders)
+
+    def apply(self, x: jax.Array) -> jax.Array:
+        X = x.reshape(-1, self.n_inputs)
+        parts = [jnp.diff(X, n=k, axis=0).ravel() / self.dt**k for k in self.orders]
+        return jnp.concatenate(parts) if parts else jnp.zeros((0,), x.dtype)
+
+    def norms(self, n: int) -> np.ndarray:
+        """Row norms: :math:`\\sqrt{\\binom{2n}{n}}/dt^n` for every row of order ``n``."""
+        N = n // self.n_inputs
+        parts = [
+            np.full((N - k) * self.n_inputs, math.sqrt(math.comb(2 * k, k)) / self.dt**k)
+            for k in self.orders
+        ]
+        return np.concatenate(parts) if parts else np.zeros((0,))
+
+
+class Setup(NamedTuple):
+    """What a QP's ``P`` and rows fix: :math:`H = P^{-1}`, whether ``P ≻ 0``, the norms of
+    the rows ``[A; C; I]`` and the dense (not banded) rows of ``C``."""
+
+    H: jax.Array
+    ok: jax.Array
+    norms: jax.Array
+    dense: jax.Array
+
+
+def setup(qp: QP, bands: Bands | None = None) -> Setup:
+    """:math:`P^{-1}` through a Cholesky factorisation (``ok`` False unless ``P ≻ 0``) and
+    the row data of ``qp``: once per run when only ``q`` and the bounds change."""
+    P = qp.P
+    L = jnp.linalg.cholesky(P)
+    d = jnp.diagonal(L)
+    ok = jnp.all(jnp.isfinite(L)) & (jnp.min(d) > 1e-12 * jnp.max(jnp.abs(d)))
+    L = jnp.where(ok, L, jnp.eye(P.shape[0], dtype=P.dtype))
+    H = jax.scipy.linalg.cho_solve((L, True), jnp.eye(P.shape[0], dtype=P.dtype))
+    n = qp.q.shape[0]
+    dense = qp.C[0 if bands is None else bands.n_rows(n):]
+    parts = [jnp.linalg.norm(qp.A, axis=1)] if qp.A.shape[0] else []
+    if bands is not None:
+        parts.append(jnp.asarray(bands.norms(n)))
+    parts += [jnp.linalg.norm(dense, axis=1), jnp.ones(n, P.dtype)]
+    norms = jnp.concatenate(parts)
+    return Setup(0.5 * (H + H.T), ok, jnp.where(norms > 0, norms, 1.0), dense)
+
+
+class _Rows(NamedTuple):
+    """All constraint rows of a QP, ``[A; C; I]``, with products that use their structure."""
+
+    A: jax.Array
+    C: jax.Array
+    dense: jax.Array  # the rows of C after the banded ones
+    bands: Bands | None
+
+    @property
+    def sizes(self):
+        return self.A.shape[0], self.C.shape[0], self.C.shape[1]
+
+    def matvec(self, x):
+        parts = [self.A @ x] if self.A.shape[0] else []
+        if self.bands is not None:
+            parts.append(self.bands.apply(x))
+        if self.dense.shape[0]:
+            parts.append(self.dense @ x)
+        parts.append(x)
+        return jnp.concatenate(parts)
+
+    def gather(self, idx):
+        """Rows ``idx`` (``(k,)`` ints into ``[A; C; I]``) as a ``(k, n)`` array."""
+        n_eq, m, n = self.sizes
+        rows = jax.nn.one_hot(idx - n_eq - m, n, dtype=self.C.dtype)
+        if m:
+            rows = jnp.where(((idx >= n_eq) & (idx < n_eq + m))[:, None],
+                             self.C[jnp.clip(idx - n_eq, 0, m - 1)], rows)
+        if n_eq:
+            rows = jnp.where((idx < n_eq)[:, None], self.A[jnp.clip(idx, 0, n_eq - 1)], rows)
+        return rows
+
+
+class _State(NamedTuple):
+    x: jax.Array  # (n,) primal iterate
+    idx: jax.Array  # (k,) row in each slot, -1 when free
+    side: jax.Array  # (k,) +1 upper / -1 lower bound active
+    mu: jax.Array  # (k,) multipliers >= 0 of the signed normals
+    NA: jax.Array  # (k, n) signed normalised normals
+    Y: jax.Array  # (n, k) H NA^T
+    S: jax.Array  # (k, k) NA H NA^T
+    in_set: jax.Array  # (m_total,) bool: row is active
+    pend: jax.Array  # () row being added, -1 if none
+    pend_side: jax.Array
+    mu_p: jax.Array
+    n_p: jax.Array  # (n,)
+    y_p: jax.Array  # (n,) H n_p
+    it: jax.Array
+    code: jax.Array  # SOLVED / MAX_ITER / INFEASIBLE / ERROR, valid once done
+    done: jax.Array
+    full: jax.Array  # the active set outgrew the slots
+
+
+def _masked(S, used):
+    both = used[:, None] & used[None, :]
+    return jnp.where(both, S, 0.0) + jnp.diag(jnp.where(used, 0.0, 1.0))
+
+
+def _schur_solve(S, used, rhs):
+    L = jnp.linalg.cholesky(_masked(S, used))
+    return jnp.where(used, jax.scipy.linalg.cho_solve((L, True), jnp.where(used, rhs, 0.0)), 0.0)
+
+
+def slots(n: int, m_total: int, max_active: int | None) -> int:
+    """Slots for the active set: at most ``min(n, m_total)`` rows can be independent and
+    active; by default ``max(128, n // 4)`` of them (the Schur complement is factored once
+    per iteration, so its size is what an iteration costs beyond the products)."""
+    cap = max(1, min(n, m_total))
+    return min(cap, max(128, n // 4) if max_active is None else max_active)
+
+
+def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
+          bands: Bands | None = None, max_iter: int = 1000, rtol: float = 1e-11,
+          max_active: int | None = None):
+    """Solve one QP (vmap for batches). ``warm_z`` ``(n_eq + m + n,)``: multipliers of a
+    previous solve (their signs give the starting active set). Returns ``(x, z, code,
+    iterations)`` with ``z`` over ``[A; C; I]`` (positive at an upper bound)."""
+    n_eq, m, n = qp.A.shape[0], qp.C.shape[0], qp.q.shape[0]
+    m_total = n_eq + m + n
+    dtype = qp.q.dtype
+    rows = _Rows(qp.A, qp.C, kept.dense, bands)
+    norms = kept.norms
+    lo = jnp.concatenate([qp.b, qp.l, qp.lb]) / norms
+    hi = jnp.concatenate([qp.b, qp.u, qp.ub]) / norms
+    H = kept.H
+    x0 = -(H @ qp.q)
+
+    def bound_of(i, s):
+        return jnp.where(s > 0, hi[i], -lo[i])
+
+    # -- hot start: the warm active set, pruned until its multipliers are >= 0 ------------
+    k0 = slots(n, m_total, max_active)
+    mag = jnp.abs(warm_z)
+    (idx,) = jnp.nonzero(mag > 1e-9 * jnp.max(mag, initial=0.0), size=k0, fill_value=m_total)
+    used = (idx < m_total) & active
+    idx = jnp.minimum(idx, m_total - 1)
+    side = jnp.where(warm_z[idx] > 0, 1.0, -1.0)
+    used &= jnp.isfinite(bound_of(idx, side))
+    NA = side[:, None] * rows.gather(idx) / norms[idx][:, None]
+    NA = jnp.where(used[:, None], NA, 0.0)
+    Y = H @ NA.T
+    S = NA @ Y
+    beta = jnp.where(used, bound_of(idx, side), 0.0)
+    rhs = NA @ x0 - beta
+
+    def prune(c):
+        used, _ = c
+        mu = _schur_solve(S, used, rhs)
+        neg = used & (mu < 0)
+        return used & ~neg, jnp.any(neg)
+
+    used, _ = jax.lax.while_loop(lambda c: c[1], prune, (used, jnp.any(used)))
+    L = jnp.linalg.cholesky(_masked(S, used))
+    well = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diagonal(L)) ** 2 > 1e-13 * jnp.max(jnp.diagonal(S), initial=1.0))
+    used &= well
+    mu = _schur_solve(S, used, rhs)
+    idx = jnp.where(used, idx, -1)
+    in_set = jnp.zeros(m_total, bool).at[jnp.where(used, idx, m_total)].set(True, mode="drop")
+    zero_n = jnp.zeros(n, dtype)
+    state = _State(
+        x=x0 - Y @ mu, idx=idx, side=side, mu=mu, NA=NA, Y=Y, S=S, in_set=in_set,
+        pend=jnp.int32(-1), pend_side=jnp.asarray(1.0, dtype), mu_p=jnp.asarray(0.0, dtype),
+        n_p=zero_n, y_p=zero_n, it=jnp.int32(0),
+        code=jnp.int32(jnp.where(kept.ok, SOLVED, ERROR)),
+        done=~active | ~kept.ok, full=jnp.asarray(False),
+    )
+
+    def body(st: _State) -> _State:
+        used = st.idx >= 0
+        # 1. a new violated row, if none is pending
+        g = rows.matvec(st.x) / norms
+        v_hi, v_lo = g - hi, lo - g
+        scale = jnp.linalg.norm(st.x)
+        tol = rtol * (scale + jnp.where(v_hi >= v_lo, jnp.abs(jnp.where(jnp.isfinite(hi), hi, 0.0)),
+                                        jnp.abs(jnp.where(jnp.isfinite(lo), lo, 0.0))))
+        viol = jnp.where(st.in_set, -jnp.inf, jnp.maximum(v_hi, v_lo) - tol)
+        p = jnp.argmax(viol).astype(jnp.int32)
+        new = st.pend < 0
+        optimal = new & ~(viol[p] > 0)
+        s_new = jnp.where(v_hi[p] >= v_lo[p], 1.0, -1.0)
+        n_new = s_new * rows.gather(p[None])[0] / norms[p]
+        pend = jnp.where(new, p, st.pend)
+        pend_side = jnp.where(new, s_new, st.pend_side)
+        mu_p = jnp.where(new, 0.0, st.mu_p)
+        n_p = jnp.where(new, n_new, st.n_p)
+        y_p = jnp.where(new, H @ n_new, st.y_p)
+        # 2. one step towards it
+        Ny = st.NA @ y_p
+        r = _schur_solve(st.S, used, Ny)
+        dx = y_p - st.Y @ r
+        theta = jnp.dot(n_p, dx)
+        reach = theta > 1e-14 * jnp.maximum(jnp.dot(n_p, y_p), 1e-300)
+        v = jnp.dot(n_p, st.x) - bound_of(pend, pend_side)
+        t_full = jnp.where(reach, jnp.maximum(v, 0.0) / jnp.where(reach, theta, 1.0), jnp.inf)
+        blocking = used & (r > 1e-12 * jnp.max(jnp.abs(r), initial=0.0))
+        ratios = jnp.where(blocking, st.mu / jnp.where(blocking, r, 1.0), jnp.inf)
+        j = jnp.argmin(ratios)
+        t_drop = ratios[j]
+        add = t_full <= t_drop
+        infeasible = ~jnp.isfinite(jnp.minimum(t_full, t_drop))
+        free = jnp.argmin(used)  # first free slot
+        overflow = add & used[free] & ~optimal
+        stop = optimal | infeasible | overflow
+        t = jnp.where(stop, 0.0, jnp.minimum(t_full, t_drop))
+        x = jnp.where(reach, st.x - t * dx, st.x)
+        mu = jnp.maximum(st.mu - t * r, 0.0)
+        mu_p = mu_p + t
+        # add p into a free slot, or drop the blocking row
+        do_add = add & ~stop
+        do_drop = ~add & ~stop
+        slot = jnp.where(do_add, free, j)
+        NA = jnp.where(do_add, st.NA.at[slot].set(n_p), st.NA)
+        Y = jnp.where(do_add, st.Y.at[:, slot].set(y_p), st.Y)
+        col = NA @ y_p
+        S = jnp.where(do_add, st.S.at[:, slot].set(col).at[slot, :].set(col), st.S)
+        idx = jnp.where(do_add, st.idx.at[slot].set(pend), st.idx)
+        idx = jnp.where(do_drop, idx.at[slot].set(-1), idx)
+        side = jnp.where(do_add, st.side.at[slot].set(pend_side), st.side)
+        mu = jnp.where(do_add, mu.at[slot].set(mu_p), mu)
+        mu = jnp.where(do_drop, mu.at[slot].set(0.0), mu)
+        gone = jnp.where(do_drop, st.idx[j], m_total)
+        in_set = st.in_set.at[jnp.where(do_add, pend, m_total)].set(True, mode="drop")
+        in_set = in_set.at[gone].set(False, mode="drop")
+        it = st.it + jnp.where(stop, 0, 1).astype(jnp.int32)
+        code = jnp.where(infeasible & ~optimal, INFEASIBLE, SOLVED)
+        code = jnp.where(it >= max_iter, MAX_ITER, code)
+        done = (optimal | infeasible | (it >= max_iter)) & ~overflow
+        done |= ~jnp.all(jnp.isfinite(x))
+        code = jnp.where(jnp.all(jnp.isfinite(x)), code, ERROR)
+        return _State(x, idx, side, mu, NA, Y, S, in_set,
+                      jnp.where(do_add | optimal, -1, pend).astype(jnp.int32), pend_side, mu_p,
+                      n_p, y_p, it, code.astype(jnp.int32), done, overflow)
+
+    def running(st):
+        return ~st.done & ~st.full
+
+    def finish(st):
+        """Re-solve the final active set and refine once with P itself."""
+        used = st.idx >= 0
+        NA, Y, S = st.NA, st.Y, st.S
+        beta = jnp.where(used, bound_of(jnp.maximum(st.idx, 0), st.side), 0.0)
+        mu = _schur_solve(S, used, NA @ x0 - beta)
+        x = x0 - Y @ mu
+        r1 = qp.P @ x + qp.q + NA.T @ mu
+        r2 = jnp.where(used, NA @ x - beta, 0.0)
+        dmu = _schur_solve(S, used, r2 - Y.T @ r1)
+        x = x - H @ (r1 + NA.T @ dmu)
+        mu = mu + dmu
+        z = jnp.zeros(m_total, dtype).at[jnp.where(used, st.idx, m_total)].add(
+            jnp.where(used, st.side * mu / norms[jnp.maximum(st.idx, 0)], 0.0), mode="drop")
+        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(z))
+        code = jnp.where(finite & st.done, st.code, ERROR)
+        return x, z, code, st.it
+
+    state = jax.lax.while_loop(running, body, state)
+    x, z, code, iters = finish(state)
+    code = jnp.where(state.full, OVERFLOW, code)
+    x = jnp.where(active, x, 0.0)
+    z = jnp.where(active, z, 0.0)
+    code = jnp.where(active, code, SOLVED)
+    return x, z, code, iters

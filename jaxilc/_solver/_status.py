@@ -1,0 +1,40 @@
+"""Status codes of a step, each with a message for people."""
+
+from __future__ import annotations
+
+import enum
+
+
+class Status(enum.IntEnum):
+    """Per-iteration status codes reported by the policy and by :func:`jaxilc.run`;
+    ``Status(code).message`` says what happened and what it means for the step."""
+
+    SOLVED = 0  #: QP solved, step taken
+    MAX_ITER = 1  #: QP solver hit its iteration limit; step rejected
+    PRIMAL_INFEASIBLE = 2  #: QP infeasible (e.g. workspace unreachable); step rejected
+    DUAL_INFEASIBLE = 3  #: QP unbounded; step rejected
+    SOLVER_ERROR = 4  #: solver failed otherwise or returned non-finite values; step rejected
+    BAD_MEASUREMENT = 5  #: measurement had NaN/inf (failed experiment); step rejected
+    CONVERGED = 6  #: ``||Δz*|| < tol`` reached earlier; state frozen, no step
+
+    @property
+    def message(self) -> str:
+        return _MESSAGES[self]
+
+
+_MESSAGES = {
+    Status.SOLVED: "QP solved; the step was taken",
+    Status.MAX_ITER: "the QP solver reached its iteration limit (QPSolver.max_iter); step "
+    "rejected, the input is repeated",
+    Status.PRIMAL_INFEASIBLE: "the QP has no feasible point (limits or workspace cannot be met "
+    "from this input); step rejected, the input is repeated",
+    Status.DUAL_INFEASIBLE: "the QP is unbounded (its Hessian is not positive definite along a "
+    "free direction); step rejected, the input is repeated",
+    Status.SOLVER_ERROR: "the QP solver failed (an exception, non-finite output, or a Hessian "
+    "that is not positive definite or an active set larger than QPSolver.max_active for the "
+    "active-set backend); step rejected, the input is "
+    "repeated",
+    Status.BAD_MEASUREMENT: "the measurement contains NaN or inf (a failed experiment); step "
+    "rejected, the input is repeated",
+    Status.CONVERGED: "the run converged earlier (step norm below tol); the state is frozen",
+}

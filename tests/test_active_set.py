@@ -1,0 +1,186 @@
+"""The in-XLA dual active-set backend against a second solver and against itself."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxilc
+from jaxilc._qp import build_condensed
+from jaxilc._solver import Bands, _proxsuite, setup
+
+CLARABEL = jaxilc.QPSolver(backend="clarabel", eps_abs=1e-11)
+
+
+def random_qp(seed, n=30, m=45, n_eq=2, box=True, scale=10.0):
+    rng = np.random.default_rng(seed)
+    M = rng.standard_normal((n, n))
+    lo, hi = -np.ones(m), np.ones(m)
+    hi[::4] = np.inf
+    lo[1::5] = -np.inf
+    return jaxilc.QP(
+        P=jnp.asarray(M @ M.T + 0.1 * np.eye(n)), q=jnp.asarray(scale * rng.standard_normal(n)),
+        A=jnp.asarray(rng.standard_normal((n_eq, n))), b=jnp.asarray(rng.standard_normal(n_eq)),
+        C=jnp.asarray(rng.standard_normal((m, n))), l=jnp.asarray(lo), u=jnp.asarray(hi),
+        lb=jnp.full(n, -0.4 if box else -jnp.inf), ub=jnp.full(n, jnp.inf),
+    )
+
+
+def kkt_residuals(qp, sol):
+    """Stationarity, equality, bound violation and complementarity, relative."""
+    P, q, A, b, C, l, u, lb, ub = (np.asarray(a) for a in qp)
+    x, y, z, zb = (np.asarray(a) for a in sol)
+    stat = np.abs(P @ x + q + A.T @ y + C.T @ z + zb).max() / (1 + np.abs(q).max())
+    Cx = C @ x
+    prim = max(np.max(Cx - u, initial=0), np.max(l - Cx, initial=0), np.max(lb - x, initial=0),
+               np.max(x - ub, initial=0), np.abs(A @ x - b).max(initial=0))
+    wrong_sign = max(np.max(-z[np.isinf(u)], initial=0), np.max(z[np.isinf(l)], initial=0))
+    slack = np.where(z > 0, u - Cx, np.where(z < 0, Cx - l, 0.0))
+    comp = np.max(np.abs(z * np.where(np.isfinite(slack), slack, 0.0)), initial=0.0)
+    return stat, prim, wrong_sign, comp
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_qps_match_clarabel_and_satisfy_kkt(seed):
+    qp = random_qp(seed, box=seed % 2 == 0, n_eq=seed % 3)
+    ref, st_ref, _ = jaxilc.solve_qp(qp, CLARABEL)
+    sol, status, iters = jaxilc.solve_qp(qp, "active_set")
+    assert int(st_ref) == int(status) == jaxilc.Status.SOLVED and int(iters) > 0
+    np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
+    stat, prim, wrong_sign, comp = kkt_residuals(qp, sol)
+    assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-9
+
+
+def test_hot_start_changes_the_path_not_the_answer():
+    qp = random_qp(7)
+    cold, _, it_cold = jaxilc.solve_qp(qp, "active_set")
+    rng = np.random.default_rng(0)
+    guesses = {
+        "the answer": cold,
+        "random signs": jaxilc.QPSolution(*(jnp.asarray(rng.standard_normal(a.shape)) for a in cold)),
+        "flipped": jax.tree_util.tree_map(lambda a: -a, cold),
+    }
+    for name, warm in guesses.items():
+        sol, status, iters = jaxilc.solve_qp(qp, "active_set", warm)
+        assert int(status) == jaxilc.Status.SOLVED, name
+        np.testing.assert_allclose(sol.x, cold.x, rtol=1e-9, atol=1e-10, err_msg=name)
+    _, _, it_hot = jaxilc.solve_qp(qp, "active_set", cold)
+    assert int(it_hot) == 0 < int(it_cold)
+
+
+def test_a_large_active_set_and_too_few_slots():
+    """98 active rows: solved with the default slots, reported (never cut short) with 64."""
+    qp = random_qp(1, n=100, m=300, n_eq=0, box=False, scale=100.0)
+    qp = qp._replace(l=jnp.full(300, -0.1), u=jnp.full(300, 0.1))
+    ref, _, _ = jaxilc.solve_qp(qp, CLARABEL)
+    sol, status, _ = jaxilc.solve_qp(qp, "active_set")
+    assert np.sum(np.abs(np.asarray(sol.z)) > 0) > 64
+    assert int(status) == jaxilc.Status.SOLVED
+    np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
+    _, status, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(max_active=64))
+    assert int(status) == jaxilc.Status.SOLVER_ERROR
+
+
+def test_failures_are_reported():
+    qp = random_qp(2, n_eq=0, box=False)
+    infeasible = qp._replace(l=qp.l.at[0].set(2.0), u=qp.u.at[0].set(1.0))
+    indefinite = qp._replace(P=qp.P - 1e3 * jnp.eye(qp.q.shape[0]))
+    cases = {
+        "infeasible": (infeasible, jaxilc.QPSolver(), jaxilc.Status.PRIMAL_INFEASIBLE),
+        "indefinite": (indefinite, jaxilc.QPSolver(), jaxilc.Status.SOLVER_ERROR),
+        "iteration limit": (qp, jaxilc.QPSolver(max_iter=1), jaxilc.Status.MAX_ITER),
+    }
+    for name, (q, solver, expected) in cases.items():
+        _, status, _ = jaxilc.solve_qp(q, solver)
+        assert int(status) == expected, name
+
+
+def test_vmap_equals_a_loop_and_a_failure_stays_in_its_member():
+    qps = [random_qp(s, n_eq=0) for s in (3, 4, 5)]
+    qps[1] = qps[1]._replace(l=qps[1].l.at[0].set(5.0), u=qps[1].u.at[0].set(4.0))  # infeasible
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *qps)
+    batch, status, iters = jax.jit(jax.vmap(lambda q: jaxilc.solve_qp(q, "active_set")))(stacked)
+    assert list(np.asarray(status)) == [0, jaxilc.Status.PRIMAL_INFEASIBLE, 0]
+    for i in (0, 2):
+        single, _, it = jaxilc.solve_qp(qps[i], "active_set")
+        np.testing.assert_allclose(batch.x[i], single.x, rtol=1e-12, atol=1e-14)
+        assert int(iters[i]) == int(it)
+    # a member that is not active costs no iteration
+    _, _, it = jax.vmap(lambda q, a: jaxilc.solve_qp(q, "active_set", active=a))(
+        stacked, jnp.array([True, False, True]))
+    assert int(it[1]) == 0 and int(it[0]) > 0
+
+
+def test_host_backend_failure_isolated_to_its_member(monkeypatch):
+    qps = [random_qp(s, n_eq=0, box=False) for s in (3, 4, 5)]
+    bad_q = float(qps[1].q[0])
+    original = _proxsuite.solve
+
+    def flaky(problems, warms, cfg):
+        if any(float(p.q[0]) == bad_q for p in problems):
+            if len(problems) > 1:
+                raise RuntimeError("injected failure in a batch")
+            raise RuntimeError("injected failure")
+        return original(problems, warms, cfg)
+
+    monkeypatch.setattr(_proxsuite, "solve", flaky)
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *qps)
+    solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-10)
+    sol, status, _ = jax.vmap(lambda q: jaxilc.solve_qp(q, solver))(stacked)
+    assert list(np.asarray(status)) == [0, jaxilc.Status.SOLVER_ERROR, 0]
+    assert np.all(np.isfinite(np.asarray(sol.x[0]))) and np.all(np.isfinite(np.asarray(sol.x[2])))
+
+
+def test_every_status_has_a_message():
+    for status in jaxilc.Status:
+        assert isinstance(status.message, str) and len(status.message) > 10
+
+
+def test_bands_are_the_difference_rows(linear_system):
+    problem, plant, G, _ = linear_system
+    u = problem.target
+    F = jaxilc.model_jacobian(plant, u)
+    R, _ = problem.cost_hessian(2)
+    qp = build_condensed(problem, u, u, u, F, R)
+    bands = Bands((1, 2, 3), 2, problem.dt)
+    n = qp.q.shape[0]
+    x = jnp.asarray(np.random.default_rng(0).standard_normal(n))
+    k = bands.n_rows(n)
+    np.testing.assert_allclose(bands.apply(x), qp.C[:k] @ x, rtol=1e-12, atol=1e-12 * float(jnp.abs(qp.C[:k] @ x).max()))
+    np.testing.assert_allclose(setup(qp, bands).norms[:k], np.linalg.norm(qp.C[:k], axis=1), rtol=1e-12)
+    # with and without the declared structure: the same answer
+    with_bands, _, _ = jaxilc.solve_qp(qp, "active_set", bands=bands)
+    plain, _, _ = jaxilc.solve_qp(qp, "active_set")
+    np.testing.assert_allclose(with_bands.x, plain.x, rtol=1e-10, atol=1e-14)
+
+
+def test_kept_setup_equals_rebuilding_and_the_reference(linear_system):
+    """A constant Jacobian kept for the run gives the steps of a Jacobian recomputed each
+    QP, and the rms curve of the ProxSuite path within 0.1 %."""
+    problem, plant, G, _ = linear_system
+    u0 = problem.target
+    F = jnp.asarray(G)
+    runs = {}
+    for name, kw in {
+        "kept": dict(jacobian=F),
+        "recomputed": dict(jacobian="fwd"),
+        "proxsuite": dict(jacobian="fwd", solver=jaxilc.QPSolver("proxsuite", eps_abs=1e-12)),
+    }.items():
+        policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(0.8, 0.5), **kw)
+        runs[name] = jaxilc.run(policy, plant, u0, 6, key=jax.random.key(1), noise_std=1e-6)
+        assert np.all(np.asarray(runs[name].status) == 0), name
+    np.testing.assert_allclose(runs["kept"].u, runs["recomputed"].u, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(runs["kept"].rms, runs["proxsuite"].rms, rtol=1e-3)
+    assert runs["kept"].rms[-1] < 0.5 * runs["kept"].rms[0]
+
+
+def test_converged_members_of_a_batch_spend_no_qp_iterations(linear_system):
+    problem, plant, G, _ = linear_system
+    policy = jaxilc.SQPILC(problem, plant, step_size=1.0, jacobian=jnp.asarray(G), tol=1e-9)
+    keys = jax.random.split(jax.random.key(0), 2)
+    res = jax.vmap(lambda k, s: jaxilc.run(policy, plant, problem.target, 5, key=k, noise_std=s))(
+        keys, jnp.array([0.0, 1e-5]))
+    status, iters = np.asarray(res.status), np.asarray(res.qp_iterations)
+    frozen = status == jaxilc.Status.CONVERGED
+    assert frozen[0].any() and not frozen[1].any()
+    assert np.all(iters[frozen] == 0)
