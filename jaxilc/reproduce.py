@@ -183,7 +183,8 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
         t0 = time.perf_counter()
         runs[group, name, kind] = jaxilc.study(
             problem, truth, models[name], inits[kind], iterations=K, realizations=R, c=np.asarray(cs),
-            eta0=settings.eta0, noise_std=settings.noise_std, seed=settings.seed, jacobian=jacobians[name])
+            eta0=settings.eta0, noise_std=settings.noise_std, seed=settings.seed, jacobian=jacobians[name],
+            constant_jacobian=name == "LM")
         timings[f"{group}/{name}/{kind}"] = round(time.perf_counter() - t0, 2)
         say(f"  {group:8s} {name:4s} {kind:18s} c={list(cs)}: final median rms "
             f"{runs[group, name, kind].summary.median[:, -1].min() * 1e6:.2f} um ({timings[f'{group}/{name}/{kind}']:.0f} s)")

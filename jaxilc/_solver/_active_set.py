@@ -199,6 +199,7 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     hi = jnp.concatenate([qp.b, qp.u, qp.ub]) / norms
     H = kept.H
     x0 = -(H @ qp.q)
+    inverted = jnp.any(lo > hi)  # a row with l > u: no point satisfies it
 
     def bound_of(i, s):
         return jnp.where(s > 0, hi[i], -lo[i])
@@ -236,8 +237,8 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
         x=x0 - Y @ mu, idx=idx, side=side, mu=mu, NA=NA, Y=Y, S=S, in_set=in_set,
         pend=jnp.int32(-1), pend_side=jnp.asarray(1.0, dtype), mu_p=jnp.asarray(0.0, dtype),
         n_p=zero_n, y_p=zero_n, it=jnp.int32(0),
-        code=jnp.int32(jnp.where(kept.ok, SOLVED, ERROR)),
-        done=~active | ~kept.ok, full=jnp.asarray(False),
+        code=jnp.int32(jnp.where(kept.ok, jnp.where(inverted, INFEASIBLE, SOLVED), ERROR)),
+        done=~active | ~kept.ok | inverted, full=jnp.asarray(False),
     )
 
     def body(st: _State) -> _State:
