@@ -17,7 +17,8 @@ Prints, all measured in this run (each timing: warm-up first, compiled, median o
    628 and 2000 (more laps), plus the linearised servo (constant Jacobian).
 3. Batches and studies on the letter with LM: a vmapped batch of 16 runs against 16
    sequential runs, a 64-realization × 7-c × 50-iteration study, the compile time of
-   ``run``, and the rms curve of a 20-iteration run against the ProxSuite path.
+   ``run``, and the rms curve of a 20-iteration run against the ProxSuite path. (Under
+   ``vmap`` the active-set backend can hang XLA's CPU runtime: see docs/engine.md.)
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from jaxilc.demo import servo_plant
 
 EPS_OSQP = 1e-9
 BIG = 1e20
+FAST = QPSolver("active_set")  # what "jaxilc" means in the tables (the default is ProxSuite)
 
 
 def median_time(fn, repeats: int) -> float:
@@ -67,7 +69,7 @@ def along_a_run(policy, plant, u0, count, noise=1e-6, seed=0):
 # -- other stacks on the same QPs ------------------------------------------------------------
 
 def _np(qp):
-    return jaxilc.QP(*(np.asarray(a, dtype=np.float64) for a in qp))
+    return jaxilc.QP(*(np.array(a, dtype=np.float64) for a in qp))  # writable copies
 
 
 def casadi_osqp(policy, state, y, repeats):
@@ -282,7 +284,7 @@ def main():
     args = parser.parse_args()
     R, K = args.repeats, (3 if args.quick else 10)
     print(f"jaxilc {jaxilc.__version__}, {jax.devices()[0].platform}, median of {R} repeats; "
-          f"default solver {QPSolver().backend!r}; OSQP eps {EPS_OSQP:g} + polish; "
+          f"jaxilc = {FAST.backend!r}; OSQP eps {EPS_OSQP:g} + polish; "
           "errors vs Clarabel at 1e-12")
 
     prob = stage.problem()
@@ -294,7 +296,7 @@ def main():
     for start in ("constant_velocity", "time_optimal"):
         u0 = stage.initial_input(start)
         for name, (model, kw) in models.items():
-            policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(1.0, 0.5), **kw)
+            policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(1.0, 0.5), solver=FAST, **kw)
             summary[name, start] = workload(f"{name}, {start} start", policy, nl2, u0, K, R,
                                             new_matrices=name != "LM")
 
@@ -309,7 +311,7 @@ def main():
                                     j_max=500.0, workspace=(-0.01, 0.01))
         big = n > 700
         for name, model, kw in (("nonlinear", nonlinear, {}), ("linear", linear, dict(constant_jacobian=True))):
-            policy = jaxilc.SQPILC(sq, model, step_size=jaxilc.power_decay(1.0, 0.5), **kw)
+            policy = jaxilc.SQPILC(sq, model, step_size=jaxilc.power_decay(1.0, 0.5), solver=FAST, **kw)
             growth[name, n] = workload(f"square, {name} model, N = {n}", policy, plant, target,
                                        2 if big else K, 1 if big else R, others=not big and n <= 314 or
                                        (n == 628 and not args.quick), piqp_count=1 if n <= 314 else 0,
@@ -321,7 +323,7 @@ def main():
 
     print("\n3. batches and studies on the letter, LM derivatives, NL2 as the machine")
     u0 = stage.initial_input("constant_velocity")
-    policy = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(1.0, 0.5), **models["LM"][1])
+    policy = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(1.0, 0.5), solver=FAST, **models["LM"][1])
     one = jax.jit(lambda k: jaxilc.run(policy, nl2, u0, 10, key=k, noise_std=1e-6).rms)
     keys = jax.random.split(jax.random.key(0), 16)
     t0 = time.perf_counter()
@@ -339,7 +341,7 @@ def main():
     realizations, cs, iters = (8, [0.5], 10) if args.quick else (64, [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.9], 50)
     t0 = time.perf_counter()
     res = jaxilc.study(prob, nl2, lm, u0, iterations=iters, realizations=realizations, c=cs,
-                       **models["LM"][1])
+                       solver=FAST, **models["LM"][1])
     t_study = time.perf_counter() - t0
     print(f"  study {realizations} realizations x {len(cs)} c x {iters} iterations (compile included): "
           f"{t_study:.1f} s; statuses {sorted(set(np.asarray(res.result.status).ravel().tolist()))}")

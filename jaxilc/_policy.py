@@ -106,10 +106,9 @@ class SQPILC:
             (:math:`\nabla^2_u(\lambda^\top f_{model})` through JAX, PSD-projected).
         formulation: ``"condensed"`` (default; Δp eliminated, faster) or ``"full"``
             (the paper's variables ``(Δu, Δp)``).
-        solver: a :class:`QPSolver` or a backend name (``"active_set"``, ``"proxsuite"``,
-            ``"proxqp"``, …). Default: ``"active_set"`` for the condensed form (measured
-            fastest, exact to round-off; see docs/engine.md), ``"proxsuite"`` for the full
-            form, whose Hessian ``diag(R, Q)`` is singular.
+        solver: a :class:`QPSolver` or a backend name (``"proxsuite"``, the default;
+            ``"active_set"``, the in-XLA dual active-set method, condensed form only, since
+            the full form's Hessian ``diag(R, Q)`` is singular; ``"proxqp"``, …).
         tol: :func:`jaxilc.run` freezes a run once ``||Δz*|| < tol`` (0: never).
         jacobian: ``"fwd"`` (``jax.jacfwd``), ``"rev"`` (``jax.jacrev``), a function
             ``u -> F``, or an ``(N·m, N·m_u)`` array (a constant Jacobian).
@@ -169,9 +168,7 @@ class SQPILC:
                 "hessian='exact' with a constant Jacobian: an affine model has no curvature; "
                 "use hessian='zero'"
             )
-        if solver is None:
-            solver = QPSolver() if formulation == "condensed" else QPSolver(backend="proxsuite")
-        solver = as_solver(solver)
+        solver = QPSolver() if solver is None else as_solver(solver)
         if solver.in_xla and formulation == "full":
             raise ValueError(
                 f"solver {solver.backend!r} needs a positive definite Hessian, and the full "

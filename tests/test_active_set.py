@@ -10,6 +10,7 @@ from jaxilc._qp import build_condensed
 from jaxilc._solver import Bands, _proxsuite, setup
 
 CLARABEL = jaxilc.QPSolver(backend="clarabel", eps_abs=1e-11)
+AS = jaxilc.QPSolver("active_set")
 
 
 def random_qp(seed, n=30, m=45, n_eq=2, box=True, scale=10.0):
@@ -77,7 +78,7 @@ def test_a_large_active_set_and_too_few_slots():
     assert np.sum(np.abs(np.asarray(sol.z)) > 0) > 64
     assert int(status) == jaxilc.Status.SOLVED
     np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
-    _, status, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(max_active=64))
+    _, status, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("active_set", max_active=64))
     assert int(status) == jaxilc.Status.SOLVER_ERROR
 
 
@@ -86,9 +87,9 @@ def test_failures_are_reported():
     infeasible = qp._replace(l=qp.l.at[0].set(2.0), u=qp.u.at[0].set(1.0))
     indefinite = qp._replace(P=qp.P - 1e3 * jnp.eye(qp.q.shape[0]))
     cases = {
-        "infeasible": (infeasible, jaxilc.QPSolver(), jaxilc.Status.PRIMAL_INFEASIBLE),
-        "indefinite": (indefinite, jaxilc.QPSolver(), jaxilc.Status.SOLVER_ERROR),
-        "iteration limit": (qp, jaxilc.QPSolver(max_iter=1), jaxilc.Status.MAX_ITER),
+        "infeasible": (infeasible, AS, jaxilc.Status.PRIMAL_INFEASIBLE),
+        "indefinite": (indefinite, AS, jaxilc.Status.SOLVER_ERROR),
+        "iteration limit": (qp, jaxilc.QPSolver("active_set", max_iter=1), jaxilc.Status.MAX_ITER),
     }
     for name, (q, solver, expected) in cases.items():
         _, status, _ = jaxilc.solve_qp(q, solver)
@@ -162,8 +163,8 @@ def test_kept_setup_equals_rebuilding_and_the_reference(linear_system):
     F = jnp.asarray(G)
     runs = {}
     for name, kw in {
-        "kept": dict(jacobian=F),
-        "recomputed": dict(jacobian="fwd"),
+        "kept": dict(jacobian=F, solver=AS),
+        "recomputed": dict(jacobian="fwd", solver=AS),
         "proxsuite": dict(jacobian="fwd", solver=jaxilc.QPSolver("proxsuite", eps_abs=1e-12)),
     }.items():
         policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(0.8, 0.5), **kw)

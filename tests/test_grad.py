@@ -9,7 +9,7 @@ import jaxilc
 from jaxilc.demo import servo_plant
 
 K = 3
-SOLVERS = {"condensed": jaxilc.QPSolver(), "full": jaxilc.QPSolver("proxsuite", eps_abs=1e-12)}
+SOLVERS = {"condensed": jaxilc.QPSolver("active_set"), "full": jaxilc.QPSolver("proxsuite", eps_abs=1e-12)}
 
 
 def _fd(f, x, h):

@@ -81,9 +81,9 @@ def test_scaling_changes_nothing_but_the_path(linear_system):
     assert np.abs(raw).max(0).max() / np.abs(np.asarray(qp.C)).max(1).min() > 1e6
     for norms in (np.abs(kkt).max(0), np.abs(np.asarray(scaled.C)).max(1)):
         assert 0.5 < norms.min() and norms.max() < 2.0
-    solver = jaxilc.QPSolver(eps_abs=1e-11, max_iter=100_000, warm_start=False)
+    solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-11, max_iter=100_000, warm_start=False)
     sol_s, st_s, it_s = jaxilc.solve_qp(scaled, solver)
-    sol_u, st_u, it_u = jaxilc.solve_qp(qp, jaxilc.QPSolver(eps_abs=1e-7, max_iter=100_000, warm_start=False))
+    sol_u, st_u, it_u = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-7, max_iter=100_000, warm_start=False))
     assert int(st_s) == int(st_u) == jaxilc.Status.SOLVED
     x_s = jaxilc.unscale_solution(sol_s, s).x
     np.testing.assert_allclose(x_s, sol_u.x, rtol=1e-5, atol=1e-5 * float(jnp.abs(x_s).max()))
@@ -96,7 +96,7 @@ def test_proxsuite_matches_clarabel(linear_system):
     for build in (build_full, build_condensed):
         qp, s = jaxilc.ruiz_equilibrate(build(problem, u, p, y, F, R))
         ref, st_ref, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(backend="clarabel", eps_abs=1e-10))
-        got, st, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(eps_abs=1e-10))
+        got, st, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-10))
         assert int(st) == int(st_ref) == jaxilc.Status.SOLVED
         x_ref, x = jaxilc.unscale_solution(ref, s).x, jaxilc.unscale_solution(got, s).x
         np.testing.assert_allclose(x, x_ref, rtol=1e-6, atol=1e-6 * float(jnp.abs(x_ref).max()))
@@ -115,7 +115,7 @@ def test_vmapped_solve_is_one_batched_call_equal_to_single_solves(linear_system,
     calls = []
     original = _solver._host_solve
     monkeypatch.setattr(_solver, "_host_solve", lambda *a: calls.append(1) or original(*a))
-    solver = jaxilc.QPSolver(eps_abs=1e-10)
+    solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-10)
     batch, status, _ = jax.vmap(lambda q: jaxilc.solve_qp(q, solver))(stacked)
     assert len(calls) == 1
     for i, qp in enumerate(qps):
@@ -130,12 +130,13 @@ def test_infeasible_qp_is_reported():
         C=jnp.array([[1.0, 0.0], [1.0, 0.0]]), l=jnp.array([1.0, -jnp.inf]), u=jnp.array([jnp.inf, -1.0]),
         lb=jnp.full(2, -jnp.inf), ub=jnp.full(2, jnp.inf),
     )
-    for backend in ("proxsuite", "clarabel"):
+    for backend in ("proxsuite", "clarabel", "active_set"):
         _, status, _ = jaxilc.solve_qp(qp, backend)
         assert int(status) != jaxilc.Status.SOLVED
 
 
-def test_qp_vjp_matches_finite_differences():
+@pytest.mark.parametrize("backend", ["active_set", "proxsuite"])
+def test_qp_vjp_matches_finite_differences(backend):
     """Implicit differentiation of the KKT system, with active rows and an active box."""
     rng = np.random.default_rng(3)
     n = 6
@@ -146,7 +147,7 @@ def test_qp_vjp_matches_finite_differences():
         C=jnp.asarray(rng.standard_normal((3, n))), l=jnp.full(3, -0.2), u=jnp.full(3, 0.2),
         lb=jnp.full(n, -0.5), ub=jnp.full(n, 0.25),
     )
-    solver = jaxilc.QPSolver(eps_abs=1e-12)
+    solver = jaxilc.QPSolver(backend, eps_abs=1e-11 if backend == "active_set" else 1e-12)
     weights = jnp.asarray(rng.standard_normal(n))
 
     def loss(theta):

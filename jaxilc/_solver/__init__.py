@@ -2,10 +2,11 @@ r"""Dense QP solves from jitted JAX code, one backend a file behind one interfac
 
 Backends:
 
-- ``"active_set"`` (default, :mod:`._active_set`): a dual active-set method written in JAX.
+- ``"active_set"`` (:mod:`._active_set`, opt-in, see docs/engine.md for a hang it can
+  trigger in XLA's CPU runtime under ``vmap``): a dual active-set method written in JAX.
   It runs inside XLA, so ``jax.vmap`` batches it as array operations and a GPU can run it;
   it takes a kept set-up (:func:`setup`: P's inverse, row norms), banded rows and a hot start.
-- ``"proxsuite"`` (reference, :mod:`._proxsuite`) and any qpsolvers backend
+- ``"proxsuite"`` (default and reference, :mod:`._proxsuite`) and any qpsolvers backend
   (:mod:`._qpsolvers`): on the host through ``jax.pure_callback`` with
   ``vmap_method="expand_dims"``, so a vmapped batch reaches **one** host call. A member
   that raises or returns non-finite values fails alone (``Status.SOLVER_ERROR``).
@@ -49,10 +50,12 @@ class QPSolver:
     """Settings of the QP solve (hashable; static under jit).
 
     Args:
-        backend: ``"active_set"`` (default: the dual active-set method in JAX, exact to
-            round-off, needs a positive definite Hessian), ``"proxsuite"`` for ProxSuite's
-            own dense API (the reference: warm start, native two-sided rows and box,
-            ``solve_in_parallel`` for batches), or any qpsolvers backend name
+        backend: ``"proxsuite"`` (default) for ProxSuite's own dense API (the reference:
+            warm start, native two-sided rows and box, ``solve_in_parallel`` for batches),
+            ``"active_set"`` for the dual active-set method in JAX (exact to round-off,
+            needs a positive definite Hessian, 10–50× faster on the letter; under
+            ``vmap`` inside ``scan`` it sometimes hangs XLA's CPU runtime, see
+            docs/engine.md), or any qpsolvers backend name
             (``"proxqp"``, ``"clarabel"``, ``"osqp"``, ...) for comparison.
         eps_abs, eps_rel: stopping tolerances. For ProxSuite and qpsolvers backends: on the
             residuals of the (scaled) problem, default ``eps_abs = 1e-12`` (at N = 314,
@@ -80,7 +83,7 @@ class QPSolver:
         options: extra keyword arguments for a qpsolvers backend.
     """
 
-    backend: str = "active_set"
+    backend: str = "proxsuite"
     eps_abs: float | None = None
     eps_rel: float = 0.0
     max_iter: int = 10_000
@@ -280,7 +283,7 @@ _solve_diff.defvjp(_solve_fwd, _solve_bwd)
 
 def solve_qp(
     qp: QP,
-    solver: QPSolver | str = "active_set",
+    solver: QPSolver | str = "proxsuite",
     warm: QPSolution | None = None,
     *,
     kept: Setup | None = None,
