@@ -52,7 +52,6 @@ from jaxilc._qp import QP
 
 # Codes returned by :func:`solve` (mapped onto ``jaxilc.Status`` by the caller).
 SOLVED, MAX_ITER, INFEASIBLE, ERROR = 0, 1, 2, 4
-OVERFLOW = ERROR  # more active rows than slots
 
 
 @dataclasses.dataclass(frozen=True)
@@ -330,7 +329,6 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
 
     state = jax.lax.while_loop(running, body, state)
     x, z, code, iters = finish(state)
-    code = jnp.where(state.full, OVERFLOW, code)
     x = jnp.where(active, x, 0.0)
     z = jnp.where(active, z, 0.0)
     code = jnp.where(active, code, SOLVED)
