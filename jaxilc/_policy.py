@@ -28,6 +28,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxilc import _linalg
 from jaxilc._checks import as_array, check_nonnegative, check_shape
 from jaxilc._problem import TrackingProblem
 from jaxilc._qp import (
@@ -91,7 +92,7 @@ def model_jacobian(model: Plant, u: jax.Array, mode: str = "fwd") -> jax.Array:
 def psd_clip(M: jax.Array) -> jax.Array:
     """Nearest PSD matrix in Frobenius norm: eigenvalues below zero set to zero."""
     M = 0.5 * (M + M.T)
-    w, V = jnp.linalg.eigh(M)
+    w, V = _linalg.eigh(M)
     return (V * jnp.maximum(w, 0.0)[None, :]) @ V.T
 
 
@@ -106,9 +107,13 @@ class SQPILC:
             (:math:`\nabla^2_u(\lambda^\top f_{model})` through JAX, PSD-projected).
         formulation: ``"condensed"`` (default; Δp eliminated, faster) or ``"full"``
             (the paper's variables ``(Δu, Δp)``).
-        solver: a :class:`QPSolver` or a backend name (``"proxsuite"``, the default;
-            ``"active_set"``, the in-XLA dual active-set method, condensed form only, since
-            the full form's Hessian ``diag(R, Q)`` is singular; ``"proxqp"``, …).
+        solver: a :class:`QPSolver` or a backend name. Default: ``"active_set"`` (the
+            in-XLA dual active-set method, the fastest exact path; it needs the condensed
+            Hessian :math:`F^\top Q F + R` to be positive definite, which holds when the
+            model's Jacobian has full column rank on the null space of :math:`R`, and
+            reports ``Status.SOLVER_ERROR`` otherwise) for the condensed form,
+            ``"proxsuite"`` (the reference) for the full form, whose ``diag(R, Q)`` is
+            singular; any other backend by name (``"proxqp"``, ``"clarabel"``, …).
         tol: :func:`jaxilc.run` freezes a run once ``||Δz*|| < tol`` (0: never).
         jacobian: ``"fwd"`` (``jax.jacfwd``), ``"rev"`` (``jax.jacrev``), a function
             ``u -> F``, or an ``(N·m, N·m_u)`` array (a constant Jacobian).
@@ -168,7 +173,9 @@ class SQPILC:
                 "hessian='exact' with a constant Jacobian: an affine model has no curvature; "
                 "use hessian='zero'"
             )
-        solver = QPSolver() if solver is None else as_solver(solver)
+        if solver is None:
+            solver = QPSolver("active_set" if formulation == "condensed" else "proxsuite")
+        solver = as_solver(solver)
         if solver.in_xla and formulation == "full":
             raise ValueError(
                 f"solver {solver.backend!r} needs a positive definite Hessian, and the full "
@@ -240,7 +247,7 @@ class SQPILC:
             return KeptQP(F, None, None, None)
         qp = build_condensed(self.problem, u0, self.problem.target, self.problem.target, F, R)
         direct = self.solver.in_xla and not self.solver.scaling
-        return KeptQP(F, qp.P, qp.C, setup(qp, self._bands(u0.shape[1])) if direct else None)
+        return KeptQP(F, qp.P, qp.C, setup(qp, self._bands(u0.shape[1]), gram=True) if direct else None)
 
     def _bands(self, m_u: int) -> Bands:
         """The condensed QP's leading rows: the v/a/j difference operators."""

@@ -52,6 +52,28 @@ def test_random_qps_match_clarabel_and_satisfy_kkt(seed):
     assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-9
 
 
+@pytest.mark.parametrize("rank", [0, 12])
+def test_semidefinite_qps_by_proximal_iterations(rank):
+    """A singular P (rank 12 of 30, or an LP): the proximal iterations end at a KKT point
+    (which proves optimality for a convex QP; ProxSuite's objective where it solves it);
+    an unbounded one (nothing stops the linear term) is reported, not answered."""
+    qp = random_qp(11, n_eq=1, box=True)
+    M = np.random.default_rng(12).standard_normal((30, rank))
+    qp = qp._replace(P=jnp.asarray(M @ M.T), ub=jnp.full(30, 0.4))
+    sol, status, iters = jaxilc.solve_qp(qp, "active_set")
+    assert int(status) == jaxilc.Status.SOLVED
+    stat, prim, wrong_sign, comp = kkt_residuals(qp, sol)
+    assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-10
+    if rank:  # (ProxSuite and Clarabel both fail on the LP)
+        ref, st_ref, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-10))
+        objective = lambda x: 0.5 * x @ qp.P @ x + qp.q @ x  # noqa: E731
+        assert int(st_ref) == 0
+        np.testing.assert_allclose(objective(sol.x), objective(ref.x), rtol=1e-9)
+    free = qp._replace(C=qp.C[:0], l=qp.l[:0], u=qp.u[:0], lb=jnp.full(30, -jnp.inf), ub=jnp.full(30, jnp.inf))
+    _, status, _ = jaxilc.solve_qp(free, "active_set")
+    assert int(status) != jaxilc.Status.SOLVED
+
+
 def test_hot_start_changes_the_path_not_the_answer():
     qp = random_qp(7)
     cold, _, it_cold = jaxilc.solve_qp(qp, "active_set")
@@ -185,3 +207,39 @@ def test_converged_members_of_a_batch_spend_no_qp_iterations(linear_system):
     frozen = status == jaxilc.Status.CONVERGED
     assert frozen[0].any() and not frozen[1].any()
     assert np.all(iters[frozen] == 0)
+
+
+def test_rows_as_basis_atoms_and_the_gram_matrix():
+    """Every row of [A; C; I] (equalities, banded v/a/j rows, dense rows, box) rebuilt from
+    its atoms of the basis [I; A; C_dense], and the kept Gram matrix is B H Bᵀ; solves with
+    and without it agree."""
+    from jaxilc._problem import difference_matrix
+    from jaxilc._solver._active_set import _Rows
+
+    N, m_u, dt = 12, 2, 0.1
+    n = N * m_u
+    rng = np.random.default_rng(0)
+    G = np.concatenate([np.kron(difference_matrix(N, k, dt), np.eye(m_u)) for k in (1, 2, 3)])
+    D = rng.standard_normal((5, n))
+    M = rng.standard_normal((n, n))
+    m = G.shape[0] + 5
+    qp = jaxilc.QP(P=jnp.asarray(M @ M.T + np.eye(n)), q=jnp.asarray(10 * rng.standard_normal(n)),
+                   A=jnp.asarray(rng.standard_normal((2, n))), b=jnp.asarray(rng.standard_normal(2)),
+                   C=jnp.asarray(np.concatenate([G, D])), l=-jnp.full(m, 0.5), u=jnp.full(m, 0.5),
+                   lb=-jnp.full(n, 0.3), ub=jnp.full(n, 0.3))
+    bands = Bands((1, 2, 3), m_u, dt)
+    kept = setup(qp, bands, gram=True)
+    rows = _Rows(qp.A, qp.C, kept.dense, bands)
+    idx = jnp.arange(2 + m + n)
+    cols, coefs = rows.atoms(idx)
+    basis = np.concatenate([np.eye(n), np.asarray(qp.A), D])
+    rebuilt = np.einsum("ku,kun->kn", np.asarray(coefs), basis[np.asarray(cols)])
+    np.testing.assert_array_equal(rebuilt, np.asarray(rows.gather(idx)))
+    np.testing.assert_allclose(kept.gram, basis @ np.asarray(kept.H) @ basis.T, rtol=1e-12, atol=1e-12)
+    plain, _, _ = jaxilc.solve_qp(qp, "active_set", bands=bands)
+    warm = plain._replace(x=jnp.zeros(n))
+    for k in (None, kept):  # hot started, so the kept Gram matrix builds Y and S
+        sol, status, _ = jaxilc.solve_qp(qp, "active_set", warm, kept=k, bands=bands)
+        assert int(status) == 0
+        np.testing.assert_allclose(sol.x, plain.x, rtol=1e-10, atol=1e-13)
+    assert np.sum(np.abs(np.asarray(plain.z)) > 0) >= 3

@@ -33,7 +33,7 @@ def final_rms(problem, plant, model, *, eta0=0.7, c=0.5, qa=1e6, u0=None, formul
 @pytest.mark.parametrize("name,x0,h", [("eta0", 0.7, 1e-5), ("c", 0.5, 1e-5), ("qa", 1e6, 10.0)])
 def test_grad_of_final_rms_wrt_schedule_and_weight(setting, name, x0, h):
     problem, plant, model = setting
-    f = lambda x: final_rms(problem, plant, model, **{name: x})  # noqa: E731
+    f = jax.jit(lambda x: final_rms(problem, plant, model, **{name: x}))  # f(x ± h): one compile
     g = jax.grad(f)(x0)
     fd = _fd(f, x0, h)
     assert abs(float(fd)) > 0
@@ -43,9 +43,10 @@ def test_grad_of_final_rms_wrt_schedule_and_weight(setting, name, x0, h):
 def test_grad_wrt_u0_and_model_parameter(setting):
     problem, plant, _ = setting
     direction = jnp.asarray(np.random.default_rng(0).standard_normal(problem.target.shape)) * 1e-4
-    f = lambda t: final_rms(problem, plant, plant, u0=problem.target + t * direction)  # noqa: E731
+    f = jax.jit(lambda t: final_rms(problem, plant, plant, u0=problem.target + t * direction))
     np.testing.assert_allclose(jax.grad(f)(0.0), _fd(f, 0.0, 1e-3), rtol=1e-4)
 
+    @jax.jit
     def with_friction(fc):
         model = servo_plant(problem.dt, omega_n=2 * np.pi * 8.0, friction=fc, v_s=0.01, coupling=0.0)
         return final_rms(problem, plant, model)

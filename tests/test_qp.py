@@ -150,6 +150,7 @@ def test_qp_vjp_matches_finite_differences(backend):
     solver = jaxilc.QPSolver(backend, eps_abs=1e-11 if backend == "active_set" else 1e-12)
     weights = jnp.asarray(rng.standard_normal(n))
 
+    @jax.jit
     def loss(theta):
         qp = jaxilc.QP(**{**base, "q": base["q"] + theta[:n], "b": base["b"] + theta[n:n + 1],
                           "u": base["u"] + theta[n + 1:n + 4], "P": base["P"] * (1 + theta[-1])})

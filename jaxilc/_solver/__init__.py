@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxilc import _linalg
 from jaxilc._qp import QP, QPSolution
 from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
 from jaxilc._solver._active_set import Bands, Setup, setup
@@ -53,9 +54,8 @@ class QPSolver:
         backend: ``"proxsuite"`` (default) for ProxSuite's own dense API (the reference:
             warm start, native two-sided rows and box, ``solve_in_parallel`` for batches),
             ``"active_set"`` for the dual active-set method in JAX (exact to round-off,
-            needs a positive definite Hessian, 10–50× faster on the letter; under
-            ``vmap`` inside ``scan`` it sometimes hangs XLA's CPU runtime, see
-            docs/engine.md), or any qpsolvers backend name
+            needs a positive definite Hessian; the policy's default for the condensed
+            form), or any qpsolvers backend name
             (``"proxqp"``, ``"clarabel"``, ``"osqp"``, ...) for comparison.
         eps_abs, eps_rel: stopping tolerances. For ProxSuite and qpsolvers backends: on the
             residuals of the (scaled) problem, default ``eps_abs = 1e-12`` (at N = 314,
@@ -256,7 +256,7 @@ def _solve_bwd(cfg, bands, res, cot):
         ]
     )
     rhs = jnp.concatenate([g.x, g.y, jnp.where(act, gz, 0.0)])
-    w = jnp.linalg.solve(K, rhs)
+    w = _linalg.solve(K, rhs)
     wx, wy, wz = w[:n], w[n : n + n_eq], w[n + n_eq :]
     x = sol.x
     gG = -(jnp.outer(z, wx) + jnp.outer(wz, x))
@@ -297,8 +297,8 @@ def solve_qp(
     ``warm`` is a starting guess and carries no gradient. A failed solve is reported in
     ``status``; its solution must not be used as a step.
 
-    For the ``"active_set"`` backend: ``kept`` is ``keptize(qp.P)`` kept from an
-    earlier QP with the same ``P`` (computed here otherwise), ``bands`` declares banded
+    For the ``"active_set"`` backend: ``kept`` is :func:`setup` of an earlier QP
+    with the same ``P`` and rows (computed here otherwise), ``bands`` declares banded
     leading rows of ``C`` (:class:`Bands`). ``active`` (bool, default True) skips the solve
     where False: the solution is zeros, no solver iteration is spent on it.
     """

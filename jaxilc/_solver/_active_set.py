@@ -25,6 +25,9 @@ What makes it cheap for ILC:
   (:func:`setup`), for a changing Jacobian once per QP. An iteration then costs one
   matrix-vector product with :math:`H`, a Cholesky factorisation of the small
   :math:`S` (the active set lives in ``k`` fixed slots) and one product with the rows.
+  (Updating :math:`S^{-1}` by bordering and downdating instead saved 0.35 ms of 1.1 ms
+  an iteration on the letter but drifted into wrong decisions when :math:`H` is
+  ill-conditioned, e.g. in the proximal iterations below.)
 - The leading rows may be declared banded difference operators (:class:`Bands`): their
   products cost :math:`O(n)`, not :math:`O(n\cdot m)`.
 - Hot start: the previous QP's multipliers give the first active set (rows whose
@@ -41,6 +44,7 @@ system with :math:`P` itself, so the answer does not carry the inverse's round-o
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -48,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxilc import _linalg
 from jaxilc._qp import QP
 
 # Codes returned by :func:`solve` (mapped onto ``jaxilc.Status`` by the caller).
@@ -84,24 +89,61 @@ class Bands:
 
 
 class Setup(NamedTuple):
-    """What a QP's ``P`` and rows fix: :math:`H = P^{-1}`, whether ``P ≻ 0``, the norms of
+    r"""What a QP's ``P`` and rows fix: :math:`H = (P + \rho I)^{-1}` with ``rho`` 0 when
+    ``P ≻ 0`` (else the proximal weight), whether that inverse exists (``ok``), the norms of
     the rows ``[A; C; I]`` and the dense (not banded) rows of ``C``."""
 
     H: jax.Array
     ok: jax.Array
+    rho: jax.Array
     norms: jax.Array
     dense: jax.Array
+    gram: jax.Array | None = None  # see setup(..., gram=True)
 
 
-def setup(qp: QP, bands: Bands | None = None) -> Setup:
-    """:math:`P^{-1}` through a Cholesky factorisation (``ok`` False unless ``P ≻ 0``) and
-    the row data of ``qp``: once per run when only ``q`` and the bounds change."""
-    P = qp.P
-    L = jnp.linalg.cholesky(P)
+# P counts as positive definite when its Cholesky pivots stay above this fraction of the
+# largest (a condition number below about 1e14); otherwise rho = PROX * max(diag P).
+PIVOT, PROX = 1e-7, 1e-8
+
+
+def _inverse(P):
+    L = _linalg.cholesky(P)
     d = jnp.diagonal(L)
-    ok = jnp.all(jnp.isfinite(L)) & (jnp.min(d) > 1e-12 * jnp.max(jnp.abs(d)))
+    ok = jnp.all(jnp.isfinite(L)) & (jnp.min(d) > PIVOT * jnp.max(jnp.abs(d)))
     L = jnp.where(ok, L, jnp.eye(P.shape[0], dtype=P.dtype))
-    H = jax.scipy.linalg.cho_solve((L, True), jnp.eye(P.shape[0], dtype=P.dtype))
+    return _linalg.cho_solve(L, jnp.eye(P.shape[0], dtype=P.dtype)), ok
+
+
+@_linalg.one_at_a_time  # member by member, so that the second factorisation is rare
+def _proximal_inverse(P):
+    H, definite = _inverse(P)
+    rho = jnp.where(definite, 0.0, PROX * jnp.max(jnp.abs(jnp.diagonal(P)), initial=1.0))
+
+    def regularised():
+        H, ok = _inverse(P + rho * jnp.eye(P.shape[0], dtype=P.dtype))
+        return H, ok
+
+    H, ok = jax.lax.cond(definite, lambda: (H, definite), regularised)
+    return H, ok, rho
+
+
+# the largest basis (n + dense rows) whose Gram matrix setup(gram=True) keeps (128 MB)
+GRAM_MAX = 4096
+
+
+def setup(qp: QP, bands: Bands | None = None, gram: bool = False) -> Setup:
+    r""":math:`P^{-1}` through a Cholesky factorisation, or :math:`(P + \rho I)^{-1}` for the
+    proximal iterations when ``P`` is only semi-definite, and the row data of ``qp``: once
+    per run when only ``q`` and the bounds change.
+
+    ``gram`` (worth it when the set-up serves many QPs): also keep
+    :math:`K = B H B^\top` for the basis :math:`B = [I; A; C_{dense}]` of every row (a
+    banded row is a combination of at most four unit vectors), so that the hot start's
+    :math:`Y = H N_\mathcal A^\top` and :math:`S` are gathered from :math:`K` instead of
+    multiplied (:math:`O(nk)` instead of :math:`O(n^2 k)`). Skipped when the basis has
+    more than ``GRAM_MAX`` vectors."""
+    P = jax.lax.stop_gradient(qp.P)  # the solution's derivative comes from the QP's VJP
+    H, ok, rho = _proximal_inverse(P)
     n = qp.q.shape[0]
     dense = qp.C[0 if bands is None else bands.n_rows(n):]
     parts = [jnp.linalg.norm(qp.A, axis=1)] if qp.A.shape[0] else []
@@ -109,7 +151,13 @@ def setup(qp: QP, bands: Bands | None = None) -> Setup:
         parts.append(jnp.asarray(bands.norms(n)))
     parts += [jnp.linalg.norm(dense, axis=1), jnp.ones(n, P.dtype)]
     norms = jnp.concatenate(parts)
-    return Setup(0.5 * (H + H.T), ok, jnp.where(norms > 0, norms, 1.0), dense)
+    H = 0.5 * (H + H.T)
+    K = None
+    if gram and n + qp.A.shape[0] + dense.shape[0] <= GRAM_MAX:
+        D = jnp.concatenate([qp.A, dense])
+        W = H @ D.T
+        K = jnp.block([[H, W], [W.T, D @ W]])
+    return Setup(H, ok, rho, jnp.where(norms > 0, norms, 1.0), dense, K)
 
 
 class _Rows(NamedTuple):
@@ -133,6 +181,35 @@ class _Rows(NamedTuple):
         parts.append(x)
         return jnp.concatenate(parts)
 
+    def atoms(self, idx):
+        """Rows ``idx`` as combinations of at most ``U`` vectors of the basis
+        :math:`[I; A; C_{dense}]` (see :func:`setup`): ``(k, U)`` basis indices and weights."""
+        n_eq, m, n = self.sizes
+        orders = () if self.bands is None else self.bands.orders
+        U = max(orders, default=0) + 1
+        t = jnp.arange(U)
+        box = idx - n_eq - m
+        cols = jnp.where(t[None, :] == 0, jnp.clip(box, 0, n - 1)[:, None], 0)
+        coefs = jnp.where((t[None, :] == 0) & (box >= 0)[:, None], 1.0, 0.0)
+        r = idx - n_eq  # row of C
+        start = 0
+        for order in orders:
+            m_u, dt = self.bands.n_inputs, self.bands.dt
+            size = (n // m_u - order) * m_u
+            inside = (r >= start) & (r < start + size)
+            local = jnp.clip(r - start, 0, size - 1)
+            c = ((local // m_u)[:, None] + t[None, :]) * m_u + (local % m_u)[:, None]
+            w = np.array([(-1) ** (order - i) * math.comb(order, i) / dt**order if i <= order else 0.0
+                          for i in range(U)])
+            cols = jnp.where(inside[:, None], jnp.clip(c, 0, n - 1), cols)
+            coefs = jnp.where(inside[:, None], jnp.asarray(w)[None, :], coefs)
+            start += size
+        dense = ((idx < n_eq) | ((r >= start) & (r < m)))
+        basis = jnp.where(idx < n_eq, n + idx, n + n_eq + r - start)
+        cols = jnp.where(dense[:, None] & (t[None, :] == 0), basis[:, None], jnp.where(dense[:, None], 0, cols))
+        coefs = jnp.where(dense[:, None], jnp.where(t[None, :] == 0, 1.0, 0.0), coefs)
+        return cols.astype(jnp.int32), coefs.astype(self.C.dtype)
+
     def gather(self, idx):
         """Rows ``idx`` (``(k,)`` ints into ``[A; C; I]``) as a ``(k, n)`` array."""
         n_eq, m, n = self.sizes
@@ -153,6 +230,7 @@ class _State(NamedTuple):
     NA: jax.Array  # (k, n) signed normalised normals
     Y: jax.Array  # (n, k) H NA^T
     S: jax.Array  # (k, k) NA H NA^T
+    L: jax.Array  # (k, k) Cholesky factor of S on the used slots (identity elsewhere)
     in_set: jax.Array  # (m_total,) bool: row is active
     pend: jax.Array  # () row being added, -1 if none
     pend_side: jax.Array
@@ -170,9 +248,13 @@ def _masked(S, used):
     return jnp.where(both, S, 0.0) + jnp.diag(jnp.where(used, 0.0, 1.0))
 
 
-def _schur_solve(S, used, rhs):
-    L = jnp.linalg.cholesky(_masked(S, used))
-    return jnp.where(used, jax.scipy.linalg.cho_solve((L, True), jnp.where(used, rhs, 0.0)), 0.0)
+def _factor(S, used):
+    return _linalg.cholesky(_masked(S, used))
+
+
+def _schur_solve(L, used, rhs):
+    """:math:`S^{-1}` rhs on the used slots (zero elsewhere), ``L`` from :func:`_factor`."""
+    return jnp.where(used, _linalg.cho_solve(L, jnp.where(used, rhs, 0.0)), 0.0)
 
 
 def slots(n: int, m_total: int, max_active: int | None) -> int:
@@ -185,10 +267,39 @@ def slots(n: int, m_total: int, max_active: int | None) -> int:
 
 def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
           bands: Bands | None = None, max_iter: int = 1000, rtol: float = 1e-11,
-          max_active: int | None = None):
-    """Solve one QP (vmap for batches). ``warm_z`` ``(n_eq + m + n,)``: multipliers of a
+          max_active: int | None = None, max_prox: int = 200):
+    r"""Solve one QP (vmap for batches). ``warm_z`` ``(n_eq + m + n,)``: multipliers of a
     previous solve (their signs give the starting active set). Returns ``(x, z, code,
-    iterations)`` with ``z`` over ``[A; C; I]`` (positive at an upper bound)."""
+    iterations)`` with ``z`` over ``[A; C; I]`` (positive at an upper bound).
+
+    A semi-definite ``P`` (``kept.rho > 0``) is solved by proximal point iterations
+    :math:`x_{j+1} = \arg\min \tfrac12 x^\top P x + q^\top x + \tfrac\rho2\|x - x_j\|^2`
+    over the same rows, each hot-started from the last, until
+    :math:`\|x_{j+1} - x_j\|_\infty \le 10\,\mathrm{rtol}\,\max(\|x_{j+1}\|_\infty, \mathrm{rtol})`
+    (``MAX_ITER`` after ``max_prox`` of them, e.g. for an unbounded QP)."""
+    inner = functools.partial(_solve_definite, qp, kept, bands=bands, rtol=rtol, max_active=max_active)
+    prox = kept.rho > 0
+
+    def running(c):
+        _, _, code, iters, j, moved = c
+        more = prox & active & (code == SOLVED) & moved & (j < max_prox) & (iters < max_iter)
+        return (j == 0) | more
+
+    def again(c):  # the first pass is the plain solve (x = 0, or rho = 0): one copy of the loop
+        x, z, _, iters, j, _ = c
+        x1, z1, code, it = inner(qp.q - kept.rho * x, z, active, max_iter - iters)
+        moved = jnp.max(jnp.abs(x1 - x)) > 10 * rtol * jnp.maximum(jnp.max(jnp.abs(x1)), rtol)
+        return x1, z1, code, iters + it, j + 1, moved
+
+    start = (jnp.zeros_like(qp.q), warm_z, jnp.int32(SOLVED), jnp.int32(0), jnp.int32(0), True)
+    x, z, code, iters, j, moved = jax.lax.while_loop(running, again, start)
+    code = jnp.where(prox & active & moved & (code == SOLVED), MAX_ITER, code)
+    return x, z, code, iters
+
+
+def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active: jax.Array,
+                    max_iter, *, bands: Bands | None, rtol: float, max_active: int | None):
+    """The dual active-set method for ``kept.H = (P + rho I)^{-1}`` and linear term ``q``."""
     n_eq, m, n = qp.A.shape[0], qp.C.shape[0], qp.q.shape[0]
     m_total = n_eq + m + n
     dtype = qp.q.dtype
@@ -197,7 +308,7 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     lo = jnp.concatenate([qp.b, qp.l, qp.lb]) / norms
     hi = jnp.concatenate([qp.b, qp.u, qp.ub]) / norms
     H = kept.H
-    x0 = -(H @ qp.q)
+    x0 = -(H @ q)
     inverted = jnp.any(lo > hi)  # a row with l > u: no point satisfies it
 
     def bound_of(i, s):
@@ -213,27 +324,36 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     used &= jnp.isfinite(bound_of(idx, side))
     NA = side[:, None] * rows.gather(idx) / norms[idx][:, None]
     NA = jnp.where(used[:, None], NA, 0.0)
-    Y = H @ NA.T
-    S = NA @ Y
+    if kept.gram is None:
+        Y = H @ NA.T
+        S = NA @ Y
+    else:
+        cols, coefs = rows.atoms(idx)
+        coefs = jnp.where(used, side / norms[idx], 0.0)[:, None] * coefs
+        Y = jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], coefs)
+        S = jnp.einsum("ku,kulv,lv->kl", coefs, kept.gram[cols[:, :, None, None], cols[None, None, :, :]], coefs)
     beta = jnp.where(used, bound_of(idx, side), 0.0)
     rhs = NA @ x0 - beta
 
     def prune(c):
-        used, _ = c
-        mu = _schur_solve(S, used, rhs)
+        used, L, _, _ = c
+        mu = _schur_solve(L, used, rhs)
         neg = used & (mu < 0)
-        return used & ~neg, jnp.any(neg)
+        used = used & ~neg
+        L = jax.lax.cond(jnp.any(neg), _factor, lambda S, used: L, S, used)
+        return used, L, mu, jnp.any(neg)
 
-    used, _ = jax.lax.while_loop(lambda c: c[1], prune, (used, jnp.any(used)))
-    L = jnp.linalg.cholesky(_masked(S, used))
+    L = _factor(S, used)
+    used, L, mu, _ = jax.lax.while_loop(lambda c: c[3], prune, (used, L, jnp.zeros(k0, dtype), True))
     well = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diagonal(L)) ** 2 > 1e-13 * jnp.max(jnp.diagonal(S), initial=1.0))
-    used &= well
-    mu = _schur_solve(S, used, rhs)
+    used &= well  # an ill-conditioned warm set: start cold
+    L = jnp.where(well, L, jnp.eye(k0, dtype=dtype))
+    mu = jnp.where(used, mu, 0.0)
     idx = jnp.where(used, idx, -1)
     in_set = jnp.zeros(m_total, bool).at[jnp.where(used, idx, m_total)].set(True, mode="drop")
     zero_n = jnp.zeros(n, dtype)
     state = _State(
-        x=x0 - Y @ mu, idx=idx, side=side, mu=mu, NA=NA, Y=Y, S=S, in_set=in_set,
+        x=x0 - Y @ mu, idx=idx, side=side, mu=mu, NA=NA, Y=Y, S=S, L=L, in_set=in_set,
         pend=jnp.int32(-1), pend_side=jnp.asarray(1.0, dtype), mu_p=jnp.asarray(0.0, dtype),
         n_p=zero_n, y_p=zero_n, it=jnp.int32(0),
         code=jnp.int32(jnp.where(kept.ok, jnp.where(inverted, INFEASIBLE, SOLVED), ERROR)),
@@ -258,10 +378,14 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
         pend_side = jnp.where(new, s_new, st.pend_side)
         mu_p = jnp.where(new, 0.0, st.mu_p)
         n_p = jnp.where(new, n_new, st.n_p)
-        y_p = jnp.where(new, H @ n_new, st.y_p)
+        if kept.gram is None:
+            y_new = H @ n_new
+        else:
+            cols, coefs = rows.atoms(p[None])
+            y_new = kept.gram[:n][:, cols[0]] @ coefs[0] * (s_new / norms[p])
+        y_p = jnp.where(new, y_new, st.y_p)
         # 2. one step towards it
-        Ny = st.NA @ y_p
-        r = _schur_solve(st.S, used, Ny)
+        r = _schur_solve(st.L, used, st.NA @ y_p)
         dx = y_p - st.Y @ r
         theta = jnp.dot(n_p, dx)
         reach = theta > 1e-14 * jnp.maximum(jnp.dot(n_p, y_p), 1e-300)
@@ -296,13 +420,14 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
         gone = jnp.where(do_drop, st.idx[j], m_total)
         in_set = st.in_set.at[jnp.where(do_add, pend, m_total)].set(True, mode="drop")
         in_set = in_set.at[gone].set(False, mode="drop")
+        L = jax.lax.cond(do_add | do_drop, _factor, lambda S, used: st.L, S, idx >= 0)
         it = st.it + jnp.where(stop, 0, 1).astype(jnp.int32)
         code = jnp.where(infeasible & ~optimal, INFEASIBLE, SOLVED)
         code = jnp.where(it >= max_iter, MAX_ITER, code)
         done = (optimal | infeasible | (it >= max_iter)) & ~overflow
         done |= ~jnp.all(jnp.isfinite(x))
         code = jnp.where(jnp.all(jnp.isfinite(x)), code, ERROR)
-        return _State(x, idx, side, mu, NA, Y, S, in_set,
+        return _State(x, idx, side, mu, NA, Y, S, L, in_set,
                       jnp.where(do_add | optimal, -1, pend).astype(jnp.int32), pend_side, mu_p,
                       n_p, y_p, it, code.astype(jnp.int32), done, overflow)
 
@@ -312,13 +437,13 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     def finish(st):
         """Re-solve the final active set and refine once with P itself."""
         used = st.idx >= 0
-        NA, Y, S = st.NA, st.Y, st.S
+        NA, Y = st.NA, st.Y
         beta = jnp.where(used, bound_of(jnp.maximum(st.idx, 0), st.side), 0.0)
-        mu = _schur_solve(S, used, NA @ x0 - beta)
+        mu = _schur_solve(st.L, used, NA @ x0 - beta)
         x = x0 - Y @ mu
-        r1 = qp.P @ x + qp.q + NA.T @ mu
+        r1 = qp.P @ x + kept.rho * x + q + NA.T @ mu
         r2 = jnp.where(used, NA @ x - beta, 0.0)
-        dmu = _schur_solve(S, used, r2 - Y.T @ r1)
+        dmu = _schur_solve(st.L, used, r2 - Y.T @ r1)
         x = x - H @ (r1 + NA.T @ dmu)
         mu = mu + dmu
         z = jnp.zeros(m_total, dtype).at[jnp.where(used, st.idx, m_total)].add(

@@ -1,0 +1,83 @@
+r"""Dense factorisations that stay safe under ``vmap`` on the CPU.
+
+jaxlib (0.10.2 seen) runs a *batched* LAPACK call (Cholesky, triangular solve, LU,
+eigh, …) by splitting the batch into tasks on XLA's intra-op thread pool and blocking
+the calling pool thread until they finish. When every pool thread is inside such a
+call (two concurrent batched factorisations on a 2-core machine, e.g. in a vmapped
+while loop) nobody is left to run the tasks and the process waits forever at 0 % CPU.
+The functions here therefore run the batch member by member (:func:`jax.lax.map`):
+each LAPACK call sees one matrix and runs inline, and the loop costs what jaxlib's own
+serial path costs.
+
+They have no reverse-mode rule of their own unless stated: use them where the caller
+differentiates by other means (the QP's implicit VJP) or not at all.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+
+
+def one_at_a_time(f):
+    """``f`` whose batching rule maps it over the batch instead of batching its
+    LAPACK calls (the arguments that are not batched are shared by every member)."""
+    g = custom_vmap(f)
+
+    @g.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        flags = jax.tree_util.tree_leaves(in_batched)
+
+        def member(batched):
+            it = iter(batched)
+            return g(*tree.unflatten([next(it) if b else a for a, b in zip(leaves, flags)]))
+
+        out = jax.lax.map(member, [a for a, b in zip(leaves, flags) if b])
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return g
+
+
+@one_at_a_time
+def cholesky(A: jax.Array) -> jax.Array:
+    """Lower Cholesky factor :math:`L L^\\top = A` (NaN where ``A`` is not ≻ 0)."""
+    return jnp.linalg.cholesky(A)
+
+
+@one_at_a_time
+def cho_solve(L: jax.Array, b: jax.Array) -> jax.Array:
+    """:math:`x = (L L^\\top)^{-1} b` for a lower factor ``L``."""
+    return jax.scipy.linalg.cho_solve((L, True), b)
+
+
+@one_at_a_time
+def solve(A: jax.Array, b: jax.Array) -> jax.Array:
+    """:math:`x = A^{-1} b` (LU with partial pivoting)."""
+    return jnp.linalg.solve(A, b)
+
+
+@one_at_a_time
+def _eigh(M):
+    w, V = jnp.linalg.eigh(M)
+    return w, V
+
+
+@jax.custom_jvp
+def eigh(M: jax.Array):
+    """Eigen-decomposition :math:`M = V \\operatorname{diag}(w) V^\\top` of a symmetric
+    ``M``, ``w`` ascending. Differentiable (forward and reverse): with
+    :math:`\\dot M_V = V^\\top \\dot M V`, :math:`\\dot w = \\operatorname{diag}(\\dot M_V)` and
+    :math:`\\dot V = V (F \\circ \\dot M_V)`, :math:`F_{ij} = 1/(w_j - w_i)` off the diagonal."""
+    return _eigh(M)
+
+
+@eigh.defjvp
+def _eigh_jvp(primals, tangents):
+    (M,), (dM,) = primals, tangents
+    w, V = eigh(M)
+    dMV = V.T @ (0.5 * (dM + dM.T)) @ V
+    gap = w[None, :] - w[:, None]
+    F = jnp.where(gap == 0, 0.0, 1.0 / jnp.where(gap == 0, 1.0, gap))
+    return (w, V), (jnp.diagonal(dMV), V @ (F * dMV))
