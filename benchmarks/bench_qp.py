@@ -17,8 +17,7 @@ Prints, all measured in this run (each timing: warm-up first, compiled, median o
    628 and 2000 (more laps), plus the linearised servo (constant Jacobian).
 3. Batches and studies on the letter with LM: a vmapped batch of 16 runs against 16
    sequential runs, a 64-realization × 7-c × 50-iteration study, the compile time of
-   ``run``, and the rms curve of a 20-iteration run against the ProxSuite path. (Under
-   ``vmap`` the active-set backend can hang XLA's CPU runtime: see docs/engine.md.)
+   ``run``, and the rms curve of a 20-iteration run against the ProxSuite path.
 """
 
 from __future__ import annotations
@@ -39,7 +38,7 @@ from jaxilc.demo import servo_plant
 
 EPS_OSQP = 1e-9
 BIG = 1e20
-FAST = QPSolver("active_set")  # what "jaxilc" means in the tables (the default is ProxSuite)
+FAST = QPSolver("active_set")  # what "jaxilc" means in the tables (the condensed-form default)
 
 
 def median_time(fn, repeats: int) -> float:
