@@ -2,11 +2,11 @@ r"""Dense QP solves from jitted JAX code, one backend a file behind one interfac
 
 Backends:
 
-- ``"active_set"`` (:mod:`._active_set`, opt-in, see docs/engine.md for a hang it can
-  trigger in XLA's CPU runtime under ``vmap``): a dual active-set method written in JAX.
-  It runs inside XLA, so ``jax.vmap`` batches it as array operations and a GPU can run it;
-  it takes a kept set-up (:func:`setup`: P's inverse, row norms), banded rows and a hot start.
-- ``"proxsuite"`` (default and reference, :mod:`._proxsuite`) and any qpsolvers backend
+- ``"active_set"`` (:mod:`._active_set`; the policy's default for the condensed form): a
+  dual active-set method written in JAX. It runs inside XLA, so ``jax.vmap`` batches it
+  and a GPU can run it; it takes a kept set-up (:func:`setup`: P's inverse, row norms,
+  optionally the rows' Gram matrix), banded rows and a hot start.
+- ``"proxsuite"`` (``solve_qp``'s default and the reference, :mod:`._proxsuite`) and any qpsolvers backend
   (:mod:`._qpsolvers`): on the host through ``jax.pure_callback`` with
   ``vmap_method="expand_dims"``, so a vmapped batch reaches **one** host call. A member
   that raises or returns non-finite values fails alone (``Status.SOLVER_ERROR``).
@@ -51,7 +51,7 @@ class QPSolver:
     """Settings of the QP solve (hashable; static under jit).
 
     Args:
-        backend: ``"proxsuite"`` (default) for ProxSuite's own dense API (the reference:
+        backend: ``"proxsuite"`` (default here) for ProxSuite's own dense API (the reference:
             warm start, native two-sided rows and box, ``solve_in_parallel`` for batches),
             ``"active_set"`` for the dual active-set method in JAX (exact to round-off,
             needs a positive definite Hessian; the policy's default for the condensed
