@@ -331,7 +331,7 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         cols, coefs = rows.atoms(idx)
         coefs = jnp.where(used, side / norms[idx], 0.0)[:, None] * coefs
         Y = jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], coefs)
-        S = jnp.einsum("ku,kulv,lv->kl", coefs, kept.gram[cols[:, :, None, None], cols[None, None, :, :]], coefs)
+        S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
     beta = jnp.where(used, bound_of(idx, side), 0.0)
     rhs = NA @ x0 - beta
 
