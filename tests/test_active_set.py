@@ -60,15 +60,15 @@ def test_semidefinite_qps_by_proximal_iterations(rank):
     qp = random_qp(11, n_eq=1, box=True)
     M = np.random.default_rng(12).standard_normal((30, rank))
     qp = qp._replace(P=jnp.asarray(M @ M.T), ub=jnp.full(30, 0.4))
-    sol, status, iters = jaxilc.solve_qp(qp, "active_set")
+    sol, status, _ = jaxilc.solve_qp(qp, "active_set")
     assert int(status) == jaxilc.Status.SOLVED
     stat, prim, wrong_sign, comp = kkt_residuals(qp, sol)
     assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-10
     if rank:  # (ProxSuite and Clarabel both fail on the LP)
         ref, st_ref, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-10))
-        objective = lambda x: 0.5 * x @ qp.P @ x + qp.q @ x  # noqa: E731
         assert int(st_ref) == 0
-        np.testing.assert_allclose(objective(sol.x), objective(ref.x), rtol=1e-9)
+        np.testing.assert_allclose(0.5 * sol.x @ qp.P @ sol.x + qp.q @ sol.x,
+                                   0.5 * ref.x @ qp.P @ ref.x + qp.q @ ref.x, rtol=1e-9)
     free = qp._replace(C=qp.C[:0], l=qp.l[:0], u=qp.u[:0], lb=jnp.full(30, -jnp.inf), ub=jnp.full(30, jnp.inf))
     _, status, _ = jaxilc.solve_qp(free, "active_set")
     assert int(status) != jaxilc.Status.SOLVED

@@ -292,7 +292,7 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
         return x1, z1, code, iters + it, j + 1, moved
 
     start = (jnp.zeros_like(qp.q), warm_z, jnp.int32(SOLVED), jnp.int32(0), jnp.int32(0), True)
-    x, z, code, iters, j, moved = jax.lax.while_loop(running, again, start)
+    x, z, code, iters, _, moved = jax.lax.while_loop(running, again, start)
     code = jnp.where(prox & active & moved & (code == SOLVED), MAX_ITER, code)
     return x, z, code, iters
 
