@@ -89,16 +89,24 @@ class Bands:
 
 
 class Setup(NamedTuple):
-    r"""What a QP's ``P`` and rows fix: :math:`H = (P + \rho I)^{-1}` with ``rho`` 0 when
-    ``P ≻ 0`` (else the proximal weight), whether that inverse exists (``ok``), the norms of
-    the rows ``[A; C; I]`` and the dense (not banded) rows of ``C``."""
+    r"""What a QP's ``P`` and rows fix: the Cholesky factor ``L`` of :math:`P + \rho I` with
+    ``rho`` 0 when ``P ≻ 0`` (else the proximal weight), whether it exists (``ok``), the
+    norms of the rows ``[A; C; I]``, the dense (not banded) rows of ``C`` and, for a set-up
+    kept over many QPs (``setup(..., gram=True)``), :math:`H = (P + \rho I)^{-1}` and the
+    rows' Gram matrix."""
 
-    H: jax.Array
+    L: jax.Array
     ok: jax.Array
     rho: jax.Array
     norms: jax.Array
     dense: jax.Array
-    gram: jax.Array | None = None  # see setup(..., gram=True)
+    H: jax.Array | None = None
+    gram: jax.Array | None = None
+
+    def solve_P(self, b: jax.Array) -> jax.Array:
+        r""":math:`(P + \rho I)^{-1} b`: a product with ``H`` where kept, else two
+        triangular solves (cheaper than forming the inverse for one QP)."""
+        return self.H @ b if self.H is not None else _linalg.cho_solve(self.L, b)
 
 
 # P counts as positive definite when its Cholesky pivots stay above this fraction of the
@@ -106,25 +114,24 @@ class Setup(NamedTuple):
 PIVOT, PROX = 1e-7, 1e-8
 
 
-def _inverse(P):
+def _cholesky(P):
     L = _linalg.cholesky(P)
     d = jnp.diagonal(L)
     ok = jnp.all(jnp.isfinite(L)) & (jnp.min(d) > PIVOT * jnp.max(jnp.abs(d)))
-    L = jnp.where(ok, L, jnp.eye(P.shape[0], dtype=P.dtype))
-    return _linalg.cho_solve(L, jnp.eye(P.shape[0], dtype=P.dtype)), ok
+    return jnp.where(ok, L, jnp.eye(P.shape[0], dtype=P.dtype)), ok
 
 
 @_linalg.one_at_a_time  # member by member, so that the second factorisation is rare
-def _proximal_inverse(P):
-    H, definite = _inverse(P)
+def _proximal_cholesky(P):
+    L, definite = _cholesky(P)
     rho = jnp.where(definite, 0.0, PROX * jnp.max(jnp.abs(jnp.diagonal(P)), initial=1.0))
 
     def regularised():
-        H, ok = _inverse(P + rho * jnp.eye(P.shape[0], dtype=P.dtype))
-        return H, ok
+        L, ok = _cholesky(P + rho * jnp.eye(P.shape[0], dtype=P.dtype))
+        return L, ok
 
-    H, ok = jax.lax.cond(definite, lambda: (H, definite), regularised)
-    return H, ok, rho
+    L, ok = jax.lax.cond(definite, lambda: (L, definite), regularised)
+    return L, ok, rho
 
 
 # the largest basis (n + dense rows) whose Gram matrix setup(gram=True) keeps (128 MB)
@@ -143,7 +150,7 @@ def setup(qp: QP, bands: Bands | None = None, gram: bool = False) -> Setup:
     multiplied (:math:`O(nk)` instead of :math:`O(n^2 k)`). Skipped when the basis has
     more than ``GRAM_MAX`` vectors."""
     P = jax.lax.stop_gradient(qp.P)  # the solution's derivative comes from the QP's VJP
-    H, ok, rho = _proximal_inverse(P)
+    L, ok, rho = _proximal_cholesky(P)
     n = qp.q.shape[0]
     dense = qp.C[0 if bands is None else bands.n_rows(n):]
     parts = [jnp.linalg.norm(qp.A, axis=1)] if qp.A.shape[0] else []
@@ -151,13 +158,15 @@ def setup(qp: QP, bands: Bands | None = None, gram: bool = False) -> Setup:
         parts.append(jnp.asarray(bands.norms(n)))
     parts += [jnp.linalg.norm(dense, axis=1), jnp.ones(n, P.dtype)]
     norms = jnp.concatenate(parts)
-    H = 0.5 * (H + H.T)
-    K = None
-    if gram and n + qp.A.shape[0] + dense.shape[0] <= GRAM_MAX:
-        D = jnp.concatenate([qp.A, dense])
-        W = H @ D.T
-        K = jnp.block([[H, W], [W.T, D @ W]])
-    return Setup(H, ok, rho, jnp.where(norms > 0, norms, 1.0), dense, K)
+    H = K = None
+    if gram:
+        H = _linalg.cho_solve(L, jnp.eye(n, dtype=P.dtype))
+        H = 0.5 * (H + H.T)
+        if n + qp.A.shape[0] + dense.shape[0] <= GRAM_MAX:
+            D = jnp.concatenate([qp.A, dense])
+            W = H @ D.T
+            K = jnp.block([[H, W], [W.T, D @ W]])
+    return Setup(L, ok, rho, jnp.where(norms > 0, norms, 1.0), dense, H, K)
 
 
 class _Rows(NamedTuple):
@@ -299,7 +308,7 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
 
 def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active: jax.Array,
                     max_iter, *, bands: Bands | None, rtol: float, max_active: int | None):
-    """The dual active-set method for ``kept.H = (P + rho I)^{-1}`` and linear term ``q``."""
+    """The dual active-set method for ``P + rho I`` (``kept``) and linear term ``q``."""
     n_eq, m, n = qp.A.shape[0], qp.C.shape[0], qp.q.shape[0]
     m_total = n_eq + m + n
     dtype = qp.q.dtype
@@ -307,8 +316,7 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
     norms = kept.norms
     lo = jnp.concatenate([qp.b, qp.l, qp.lb]) / norms
     hi = jnp.concatenate([qp.b, qp.u, qp.ub]) / norms
-    H = kept.H
-    x0 = -(H @ q)
+    x0 = -kept.solve_P(q)
     inverted = jnp.any(lo > hi)  # a row with l > u: no point satisfies it
 
     def bound_of(i, s):
@@ -325,7 +333,7 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
     NA = side[:, None] * rows.gather(idx) / norms[idx][:, None]
     NA = jnp.where(used[:, None], NA, 0.0)
     if kept.gram is None:
-        Y = H @ NA.T
+        Y = kept.solve_P(NA.T)
         S = NA @ Y
     else:
         cols, coefs = rows.atoms(idx)
@@ -379,7 +387,7 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         mu_p = jnp.where(new, 0.0, st.mu_p)
         n_p = jnp.where(new, n_new, st.n_p)
         if kept.gram is None:
-            y_new = H @ n_new
+            y_new = kept.solve_P(n_new)
         else:
             cols, coefs = rows.atoms(p[None])
             y_new = kept.gram[:n][:, cols[0]] @ coefs[0] * (s_new / norms[p])
@@ -444,7 +452,7 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         r1 = qp.P @ x + kept.rho * x + q + NA.T @ mu
         r2 = jnp.where(used, NA @ x - beta, 0.0)
         dmu = _schur_solve(st.L, used, r2 - Y.T @ r1)
-        x = x - H @ (r1 + NA.T @ dmu)
+        x = x - kept.solve_P(r1 + NA.T @ dmu)
         mu = mu + dmu
         z = jnp.zeros(m_total, dtype).at[jnp.where(used, st.idx, m_total)].add(
             jnp.where(used, st.side * mu / norms[jnp.maximum(st.idx, 0)], 0.0), mode="drop")
