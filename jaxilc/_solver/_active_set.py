@@ -21,9 +21,10 @@ violated row cannot be reached (primal infeasible) or at ``max_iter``.
 
 What makes it cheap for ILC:
 
-- :math:`H` is an input: for a linear model it is computed once per run
-  (:func:`setup`), for a changing Jacobian once per QP. An iteration then costs one
-  matrix-vector product with :math:`H`, a Cholesky factorisation of the small
+- The set-up is an input (:func:`setup`): for a linear model it is computed once per run
+  and holds :math:`H = P^{-1}` (and the rows' Gram matrix), for a changing Jacobian it is
+  computed once per QP and holds only the Cholesky factor of :math:`P`. An iteration then
+  costs one solve with :math:`P` (a product with a kept :math:`H`), a Cholesky factorisation of the small
   :math:`S` (the active set lives in ``k`` fixed slots) and one product with the rows.
   (Updating :math:`S^{-1}` by bordering and downdating instead saved 0.35 ms of 1.1 ms
   an iteration on the letter but drifted into wrong decisions when :math:`H` is
@@ -139,15 +140,16 @@ GRAM_MAX = 4096
 
 
 def setup(qp: QP, bands: Bands | None = None, gram: bool = False) -> Setup:
-    r""":math:`P^{-1}` through a Cholesky factorisation, or :math:`(P + \rho I)^{-1}` for the
-    proximal iterations when ``P`` is only semi-definite, and the row data of ``qp``: once
-    per run when only ``q`` and the bounds change.
+    r"""The Cholesky factor of ``P`` (of :math:`P + \rho I` for the proximal iterations
+    when ``P`` is only semi-definite) and the row data of ``qp``: once per run when only
+    ``q`` and the bounds change.
 
-    ``gram`` (worth it when the set-up serves many QPs): also keep
-    :math:`K = B H B^\top` for the basis :math:`B = [I; A; C_{dense}]` of every row (a
-    banded row is a combination of at most four unit vectors), so that the hot start's
-    :math:`Y = H N_\mathcal A^\top` and :math:`S` are gathered from :math:`K` instead of
-    multiplied (:math:`O(nk)` instead of :math:`O(n^2 k)`). Skipped when the basis has
+    ``gram`` (worth it when the set-up serves many QPs): also form
+    :math:`H = (P + \rho I)^{-1}` and keep :math:`K = B H B^\top` for the basis
+    :math:`B = [I; A; C_{dense}]` of every row (a banded row is a combination of at most
+    four unit vectors), so that the hot start's :math:`Y = H N_\mathcal A^\top` and each
+    new :math:`H n_p` are gathered from :math:`K` instead of multiplied
+    (:math:`O(nk)` instead of :math:`O(n^2 k)`). :math:`K` is skipped when the basis has
     more than ``GRAM_MAX`` vectors."""
     P = jax.lax.stop_gradient(qp.P)  # the solution's derivative comes from the QP's VJP
     L, ok, rho = _proximal_cholesky(P)
@@ -257,6 +259,16 @@ def _masked(S, used):
     return jnp.where(both, S, 0.0) + jnp.diag(jnp.where(used, 0.0, 1.0))
 
 
+def _solve_rows(kept: Setup, rows: _Rows, idx, scale, N):
+    """:math:`(P + \rho I)^{-1} N^\top` for the rows ``N = scale · rows[idx]``: gathered
+    from the kept Gram matrix where there is one, else solved."""
+    if kept.gram is None:
+        return kept.solve_P(N.T)
+    cols, coefs = rows.atoms(idx)
+    n = N.shape[1]
+    return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
+
+
 def _factor(S, used):
     return _linalg.cholesky(_masked(S, used))
 
@@ -332,14 +344,8 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
     used &= jnp.isfinite(bound_of(idx, side))
     NA = side[:, None] * rows.gather(idx) / norms[idx][:, None]
     NA = jnp.where(used[:, None], NA, 0.0)
-    if kept.gram is None:
-        Y = kept.solve_P(NA.T)
-        S = NA @ Y
-    else:
-        cols, coefs = rows.atoms(idx)
-        coefs = jnp.where(used, side / norms[idx], 0.0)[:, None] * coefs
-        Y = jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], coefs)
-        S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
+    Y = _solve_rows(kept, rows, idx, jnp.where(used, side / norms[idx], 0.0), NA)
+    S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
     beta = jnp.where(used, bound_of(idx, side), 0.0)
     rhs = NA @ x0 - beta
 
@@ -386,11 +392,7 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         pend_side = jnp.where(new, s_new, st.pend_side)
         mu_p = jnp.where(new, 0.0, st.mu_p)
         n_p = jnp.where(new, n_new, st.n_p)
-        if kept.gram is None:
-            y_new = kept.solve_P(n_new)
-        else:
-            cols, coefs = rows.atoms(p[None])
-            y_new = kept.gram[:n][:, cols[0]] @ coefs[0] * (s_new / norms[p])
+        y_new = _solve_rows(kept, rows, p[None], (s_new / norms[p])[None], n_new[None])[:, 0]
         y_p = jnp.where(new, y_new, st.y_p)
         # 2. one step towards it
         r = _schur_solve(st.L, used, st.NA @ y_p)
