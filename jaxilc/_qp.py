@@ -127,9 +127,9 @@ def build_condensed(problem, u, p, y, F, R) -> QP:
     """The QP over ``Δu`` alone, ``Δp = FΔu + (y - p)`` substituted."""
     g_u, g_p = problem.cost_gradient(u, p)
     r = (y - p).ravel()
-    QF = _apply_output_weight(problem, F)
-    P = R + F.T @ QF
-    q = g_u.ravel() + F.T @ g_p.ravel() + QF.T @ r
+    P = R + F.T @ _apply_output_weight(problem, F)
+    # q = g_u + F^T (g_p + Q^T r): products with vectors only (and no transposed copy of F)
+    q = g_u.ravel() + (g_p.ravel() + _apply_output_weight(problem, r[:, None], transpose=True)[:, 0]) @ F
     G, lo, hi = _limit_rows(problem, u)
     ws = _workspace_bounds(problem, y)
     if ws is not None:
@@ -148,10 +148,11 @@ def build_condensed(problem, u, p, y, F, R) -> QP:
     )
 
 
-def _apply_output_weight(problem, M):
-    """``(2 I_N ⊗ Q_a) M`` without forming the block-diagonal matrix."""
+def _apply_output_weight(problem, M, transpose=False):
+    """``(2 I_N ⊗ Q_a) M`` (its transpose times ``M``) without forming the block-diagonal matrix."""
     N, m = problem.n_samples, problem.n_outputs
-    return (2.0 * jnp.einsum("ab,ibk->iak", problem.Qa, M.reshape(N, m, -1))).reshape(N * m, -1)
+    Qa = problem.Qa.T if transpose else problem.Qa
+    return (2.0 * jnp.einsum("ab,ibk->iak", Qa, M.reshape(N, m, -1))).reshape(N * m, -1)
 
 
 def step_from_full(problem, sol: QPSolution, n_u: int) -> Step:

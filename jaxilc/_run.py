@@ -87,16 +87,14 @@ def run(
     def iteration(carry, k):
         state, y, done = carry
 
-        def take_step(state):  # under vmap both branches run: converged members skip the QP
-            return policy._step(state, y, active=~done)
-
-        def frozen(state):
-            zero = jnp.zeros((), jnp.float64)
-            info = StepInfo(jnp.zeros_like(state.u), jnp.zeros_like(state.p), zero, zero,
-                            jnp.int32(Status.CONVERGED), jnp.zeros((), jnp.int32))
-            return state, info
-
-        state, info = jax.lax.cond(done, frozen, take_step, state)
+        # no lax.cond on `done`: under vmap it would broadcast every operand (the kept
+        # QP data, the model's weights) to each member; `active` skips the QP instead
+        new, info = policy._step(state._replace(kept=kept), y, active=~done)
+        frozen = StepInfo(jnp.zeros_like(info.du), jnp.zeros_like(info.dp), 0.0 * info.step_norm,
+                          0.0 * info.eta, jnp.int32(Status.CONVERGED), jnp.zeros((), jnp.int32))
+        pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
+        state = jax.tree.map(pick, state, new._replace(kept=None))
+        info = jax.tree.map(pick, frozen, info)
         done = done | ((info.status == Status.SOLVED) & (info.step_norm < policy.tol))
         y_next, rms = experiment(state.u, k)
         outputs = (state.u, y_next, state.p, rms, info.step_norm, info.eta, info.status, info.qp_iterations)
@@ -104,6 +102,9 @@ def run(
 
     y0, rms0 = experiment(u0, keys[0])
     state0 = policy._init(u0, y0)  # arguments checked above; a failed y0 is a status
+    # the kept QP data is the same for every iteration: outside the carry it is neither
+    # copied each step nor, under vmap, broadcast to every member of a batch
+    kept, state0 = state0.kept, state0._replace(kept=None)
     _, (u, y, p, rms, norm, eta, status, iters) = jax.lax.scan(
         iteration, (state0, y0, jnp.zeros((), bool)), keys[1:]
     )

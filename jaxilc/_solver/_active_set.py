@@ -192,6 +192,11 @@ class _Rows(NamedTuple):
         parts.append(x)
         return jnp.concatenate(parts)
 
+    def rmatvec(self, z):
+        """:math:`[A; C; I]^\top z` (the transpose of :meth:`matvec`)."""
+        x = jnp.zeros(self.C.shape[1], z.dtype)
+        return jax.linear_transpose(self.matvec, x)(z)[0]
+
     def atoms(self, idx):
         """Rows ``idx`` as combinations of at most ``U`` vectors of the basis
         :math:`[I; A; C_{dense}]` (see :func:`setup`): ``(k, U)`` basis indices and weights."""
@@ -238,16 +243,15 @@ class _State(NamedTuple):
     idx: jax.Array  # (k,) row in each slot, -1 when free
     side: jax.Array  # (k,) +1 upper / -1 lower bound active
     mu: jax.Array  # (k,) multipliers >= 0 of the signed normals
-    NA: jax.Array  # (k, n) signed normalised normals
-    Y: jax.Array  # (n, k) H NA^T
-    S: jax.Array  # (k, k) NA H NA^T
+    S: jax.Array  # (k, k) NA H NA^T (NA: the signed normalised normals of the slots)
     L: jax.Array  # (k, k) Cholesky factor of S on the used slots (identity elsewhere)
     in_set: jax.Array  # (m_total,) bool: row is active
     pend: jax.Array  # () row being added, -1 if none
     pend_side: jax.Array
     mu_p: jax.Array
-    n_p: jax.Array  # (n,)
     y_p: jax.Array  # (n,) H n_p
+    col_p: jax.Array  # (k,) NA H n_p
+    d_p: jax.Array  # () n_p^T H n_p
     it: jax.Array
     code: jax.Array  # SOLVED / MAX_ITER / INFEASIBLE / ERROR, valid once done
     done: jax.Array
@@ -269,8 +273,68 @@ def _solve_rows(kept: Setup, rows: _Rows, idx, scale, N):
     return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
 
 
+def _gram_column(kept: Setup, rows: _Rows, idx, scale, p, scale_p):
+    r""":math:`N H n_p` for the rows ``N = scale · rows[idx]`` and :math:`n_p` = ``scale_p ·
+    rows[p]``, and :math:`n_p^\top H n_p`: ``U × U`` entries of the kept Gram matrix a row."""
+    cols, coefs = rows.atoms(jnp.concatenate([jnp.maximum(idx, 0), p[None]]))
+    w = jnp.concatenate([scale, scale_p[None]])[:, None] * coefs
+    block = kept.gram[cols[:, :, None], cols[-1][None, None, :]]  # (k + 1, U, U)
+    out = jnp.einsum("ku,kuv,v->k", w, block, w[-1])
+    return out[:-1], out[-1]
+
+
 def _factor(S, used):
     return _linalg.cholesky(_masked(S, used))
+
+
+@_linalg.one_at_a_time
+def _forward_back(L, used, col):
+    r""":math:`w = L^{-1}c` and :math:`r = L^{-\top}w = S^{-1}c` on the used slots (one call
+    a member under vmap)."""
+    w = jnp.where(used, jax.scipy.linalg.solve_triangular(L, jnp.where(used, col, 0.0), lower=True), 0.0)
+    r = jnp.where(used, jax.scipy.linalg.solve_triangular(L, w, lower=True, trans=1), 0.0)
+    return w, r
+
+
+def _rank_one_update(L, v):
+    r"""Lower :math:`L'` with :math:`L'L'^\top = LL^\top + vv^\top`: with :math:`w = L^{-1}v`,
+    :math:`I + ww^\top = MM^\top` has :math:`M_{jj} = \sqrt{t_j/t_{j-1}}`,
+    :math:`M_{ij} = w_i\beta_j` (:math:`i > j`), :math:`\beta_j = w_j/\sqrt{t_j t_{j-1}}`,
+    :math:`t_j = 1 + \sum_{l \le j} w_l^2`, and :math:`L' = LM` costs :math:`O(k^2)`
+    (Gill, Golub, Murray and Saunders 1974)."""
+    w = jax.scipy.linalg.solve_triangular(L, v, lower=True)
+    t = 1.0 + jax.lax.associative_scan(jnp.add, w**2)  # (XLA's cumsum is quadratic on the CPU)
+    t_prev = jnp.concatenate([jnp.ones(1, t.dtype), t[:-1]])
+    Lw = L * w[None, :]
+    after = jax.lax.associative_scan(jnp.add, Lw, reverse=True, axis=1) - Lw  # sum over l > j
+    return jnp.tril(L * jnp.sqrt(t / t_prev)[None, :] + after * (w / jnp.sqrt(t * t_prev))[None, :])
+
+
+@_linalg.one_at_a_time
+def _drop_slot(L, S, j, vectors):
+    r"""Slot ``j`` leaves: the slots after it move down one (the free one goes last), and
+    the factor loses row and column ``j``; the rows below then need
+    :math:`L_{33}'L_{33}'^\top = L_{33}L_{33}^\top + l_{32}l_{32}^\top` (:func:`_rank_one_update`).
+    ``vectors``: ``(array, value for the freed slot)`` pairs, permuted alike."""
+    k = L.shape[0]
+    pos = jnp.arange(k)
+    perm = jnp.where(pos < j, pos, pos + 1).at[k - 1].set(j)
+    last = pos == k - 1
+    Ls = L[perm][:, perm]
+    v = jnp.where(last, 0.0, Ls[:, k - 1])
+    Ls = jnp.where(last[None, :] | last[:, None], jnp.where(last[None, :] & last[:, None], 1.0, 0.0), Ls)
+    moved = [jnp.where(last, fill, a[perm]) for a, fill in vectors]
+    return _rank_one_update(Ls, v), S[perm][:, perm], moved
+
+
+def _compact(L, S, used, vectors):
+    """Slots in use first (stable), the factor refactored when anything moved."""
+    perm = jnp.argsort(~used, stable=True)
+    moved = jnp.any(perm != jnp.arange(perm.shape[0]))
+    S = S[perm][:, perm]
+    used = used[perm]
+    L = jax.lax.cond(moved, _factor, lambda S, used: L, S, used)
+    return L, S, used, [a[perm] for a in vectors]
 
 
 def _schur_solve(L, used, rhs):
@@ -334,6 +398,19 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
     def bound_of(i, s):
         return jnp.where(s > 0, hi[i], -lo[i])
 
+    # products with the slots' normals go through the rows (banded, shared by a batch):
+    # the state holds no (k, n) array, which vmap would copy at every iteration
+    def at_slots(g, idx, side):  # N_A v from the normalised row products g = C v / norms
+        return jnp.where(idx >= 0, side * g[jnp.maximum(idx, 0)], 0.0)
+
+    def normals_times(v, idx, side):  # N_A v
+        return at_slots(rows.matvec(v) / norms, idx, side)
+
+    def normals_t_times(w, idx, side):  # N_A^T w
+        z = jnp.zeros(m_total, dtype).at[jnp.where(idx >= 0, idx, m_total)].add(
+            side * w / norms[jnp.maximum(idx, 0)], mode="drop")
+        return rows.rmatvec(z)
+
     # -- hot start: the warm active set, pruned until its multipliers are >= 0 ------------
     k0 = slots(n, m_total, max_active)
     mag = jnp.abs(warm_z)
@@ -364,12 +441,14 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
     L = jnp.where(well, L, jnp.eye(k0, dtype=dtype))
     mu = jnp.where(used, mu, 0.0)
     idx = jnp.where(used, idx, -1)
+    x = x0 - Y @ mu
+    L, S, used, (idx, side, mu) = _compact(L, S, used, [idx, side, mu])
     in_set = jnp.zeros(m_total, bool).at[jnp.where(used, idx, m_total)].set(True, mode="drop")
     zero_n = jnp.zeros(n, dtype)
     state = _State(
-        x=x0 - Y @ mu, idx=idx, side=side, mu=mu, NA=NA, Y=Y, S=S, L=L, in_set=in_set,
+        x=x, idx=idx, side=side, mu=mu, S=S, L=L, in_set=in_set,
         pend=jnp.int32(-1), pend_side=jnp.asarray(1.0, dtype), mu_p=jnp.asarray(0.0, dtype),
-        n_p=zero_n, y_p=zero_n, it=jnp.int32(0),
+        y_p=zero_n, col_p=jnp.zeros(k0, dtype), d_p=jnp.asarray(1.0, dtype), it=jnp.int32(0),
         code=jnp.int32(jnp.where(kept.ok, jnp.where(inverted, INFEASIBLE, SOLVED), ERROR)),
         done=~active | ~kept.ok | inverted, full=jnp.asarray(False),
     )
@@ -387,19 +466,26 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         new = st.pend < 0
         optimal = new & ~(viol[p] > 0)
         s_new = jnp.where(v_hi[p] >= v_lo[p], 1.0, -1.0)
-        n_new = s_new * rows.gather(p[None])[0] / norms[p]
         pend = jnp.where(new, p, st.pend)
         pend_side = jnp.where(new, s_new, st.pend_side)
         mu_p = jnp.where(new, 0.0, st.mu_p)
-        n_p = jnp.where(new, n_new, st.n_p)
-        y_new = _solve_rows(kept, rows, p[None], (s_new / norms[p])[None], n_new[None])[:, 0]
+        y_new = _solve_rows(kept, rows, p[None], (s_new / norms[p])[None],
+                            s_new * rows.gather(p[None]) / norms[p])[:, 0]
         y_p = jnp.where(new, y_new, st.y_p)
-        # 2. one step towards it
-        r = _schur_solve(st.L, used, st.NA @ y_p)
-        dx = y_p - st.Y @ r
-        theta = jnp.dot(n_p, dx)
-        reach = theta > 1e-14 * jnp.maximum(jnp.dot(n_p, y_p), 1e-300)
-        v = jnp.dot(n_p, st.x) - bound_of(pend, pend_side)
+        if kept.gram is None:
+            gy = rows.matvec(y_new) / norms
+            col_new, d_new = at_slots(gy, st.idx, st.side), s_new * gy[p]
+        else:
+            col_new, d_new = _gram_column(kept, rows, st.idx, jnp.where(used, st.side / norms[jnp.maximum(st.idx, 0)], 0.0),
+                                          p, s_new / norms[p])
+        col_p = jnp.where(new, col_new, st.col_p)
+        d_p = jnp.where(new, d_new, st.d_p)
+        # 2. one step towards it: dx = H (n_p - N_A^T r), n_p^T dx = d_p - col_p^T r
+        w, r = _forward_back(st.L, used, col_p)
+        dx = y_p - kept.solve_P(normals_t_times(r, st.idx, st.side))
+        theta = d_p - jnp.dot(w, w)  # = d_p - col_p^T r
+        reach = theta > 1e-14 * jnp.maximum(d_p, 1e-300)
+        v = pend_side * g[pend] - bound_of(pend, pend_side)
         t_full = jnp.where(reach, jnp.maximum(v, 0.0) / jnp.where(reach, theta, 1.0), jnp.inf)
         blocking = used & (r > 1e-12 * jnp.max(jnp.abs(r), initial=0.0))
         ratios = jnp.where(blocking, st.mu / jnp.where(blocking, r, 1.0), jnp.inf)
@@ -414,32 +500,33 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         x = jnp.where(reach, st.x - t * dx, st.x)
         mu = jnp.maximum(st.mu - t * r, 0.0)
         mu_p = mu_p + t
-        # add p into a free slot, or drop the blocking row
+        # add p into the first free slot (one row and column of S, one row of its factor),
+        # or drop the blocking row (the slots after it move down one)
         do_add = add & ~stop
         do_drop = ~add & ~stop
-        slot = jnp.where(do_add, free, j)
-        NA = jnp.where(do_add, st.NA.at[slot].set(n_p), st.NA)
-        Y = jnp.where(do_add, st.Y.at[:, slot].set(y_p), st.Y)
-        col = NA @ y_p
-        S = jnp.where(do_add, st.S.at[:, slot].set(col).at[slot, :].set(col), st.S)
-        idx = jnp.where(do_add, st.idx.at[slot].set(pend), st.idx)
-        idx = jnp.where(do_drop, idx.at[slot].set(-1), idx)
-        side = jnp.where(do_add, st.side.at[slot].set(pend_side), st.side)
-        mu = jnp.where(do_add, mu.at[slot].set(mu_p), mu)
-        mu = jnp.where(do_drop, mu.at[slot].set(0.0), mu)
+        col = col_p.at[free].set(d_p)
+        S_add = st.S.at[:, free].set(col).at[free, :].set(col)
+        L_add = st.L.at[free].set(w.at[free].set(jnp.sqrt(jnp.maximum(theta, 0.0))))  # bordering
+        L_drop, S_drop, (idx_drop, side_drop, mu_drop, col_drop) = _drop_slot(
+            st.L, st.S, j, [(st.idx, -1), (st.side, 1.0), (mu, 0.0), (col_p, 0.0)])
+        S = jnp.where(do_add, S_add, jnp.where(do_drop, S_drop, st.S))
+        L = jnp.where(do_add, L_add, jnp.where(do_drop, L_drop, st.L))
+        idx = jnp.where(do_add, st.idx.at[free].set(pend), jnp.where(do_drop, idx_drop, st.idx))
+        side = jnp.where(do_add, st.side.at[free].set(pend_side), jnp.where(do_drop, side_drop, st.side))
+        mu = jnp.where(do_add, mu.at[free].set(mu_p), jnp.where(do_drop, mu_drop, mu))
+        col_p = jnp.where(do_drop, col_drop, col_p)
         gone = jnp.where(do_drop, st.idx[j], m_total)
         in_set = st.in_set.at[jnp.where(do_add, pend, m_total)].set(True, mode="drop")
         in_set = in_set.at[gone].set(False, mode="drop")
-        L = jax.lax.cond(do_add | do_drop, _factor, lambda S, used: st.L, S, idx >= 0)
         it = st.it + jnp.where(stop, 0, 1).astype(jnp.int32)
         code = jnp.where(infeasible & ~optimal, INFEASIBLE, SOLVED)
         code = jnp.where(it >= max_iter, MAX_ITER, code)
         done = (optimal | infeasible | (it >= max_iter)) & ~overflow
         done |= ~jnp.all(jnp.isfinite(x))
         code = jnp.where(jnp.all(jnp.isfinite(x)), code, ERROR)
-        return _State(x, idx, side, mu, NA, Y, S, L, in_set,
+        return _State(x, idx, side, mu, S, L, in_set,
                       jnp.where(do_add | optimal, -1, pend).astype(jnp.int32), pend_side, mu_p,
-                      n_p, y_p, it, code.astype(jnp.int32), done, overflow)
+                      y_p, col_p, d_p, it, code.astype(jnp.int32), done, overflow)
 
     def running(st):
         return ~st.done & ~st.full
@@ -447,14 +534,14 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
     def finish(st):
         """Re-solve the final active set and refine once with P itself."""
         used = st.idx >= 0
-        NA, Y = st.NA, st.Y
+        L = _factor(st.S, used)  # afresh: the updated factor carries the updates' round-off
         beta = jnp.where(used, bound_of(jnp.maximum(st.idx, 0), st.side), 0.0)
-        mu = _schur_solve(st.L, used, NA @ x0 - beta)
-        x = x0 - Y @ mu
-        r1 = qp.P @ x + kept.rho * x + q + NA.T @ mu
-        r2 = jnp.where(used, NA @ x - beta, 0.0)
-        dmu = _schur_solve(st.L, used, r2 - Y.T @ r1)
-        x = x - kept.solve_P(r1 + NA.T @ dmu)
+        mu = _schur_solve(L, used, normals_times(x0, st.idx, st.side) - beta)
+        x = x0 - kept.solve_P(normals_t_times(mu, st.idx, st.side))
+        r1 = qp.P @ x + kept.rho * x + q + normals_t_times(mu, st.idx, st.side)
+        r2 = jnp.where(used, normals_times(x, st.idx, st.side) - beta, 0.0)
+        dmu = _schur_solve(L, used, r2 - normals_times(kept.solve_P(r1), st.idx, st.side))
+        x = x - kept.solve_P(r1 + normals_t_times(dmu, st.idx, st.side))
         mu = mu + dmu
         z = jnp.zeros(m_total, dtype).at[jnp.where(used, st.idx, m_total)].add(
             jnp.where(used, st.side * mu / norms[jnp.maximum(st.idx, 0)], 0.0), mode="drop")
