@@ -33,7 +33,7 @@ import numpy as np
 import jaxilc
 from jaxilc import stage
 from jaxilc._qp import build_full
-from jaxilc._solver import QPSolver, _proxsuite, setup, solve_qp
+from jaxilc._solver import QPSolver, _proxsuite, setup, solve_qp, solve_qp_from
 from jaxilc.demo import servo_plant
 
 EPS_OSQP = 1e-9
@@ -197,10 +197,11 @@ def jaxilc_split(policy, state, y, repeats):
     t_build = median_time(lambda: build(state, y), repeats)
     qp, kept_setup = build(state, y)
     warm = policy._warm(state, state.u.size)
-    solve = jax.jit(lambda qp, w, k: solve_qp(qp, policy.solver, w, kept=k, bands=bands))
-    t_solve = median_time(lambda: solve(qp, warm, kept_setup), repeats)
+    start = state.working_set if kept is not None else None
+    solve = jax.jit(lambda qp, w, k, s: solve_qp_from(qp, policy.solver, w, kept=k, bands=bands, start=s)[:3])
+    t_solve = median_time(lambda: solve(qp, warm, kept_setup, start), repeats)
     t_step = median_time(lambda: policy.step(state, y), repeats)
-    sol, status, iters = solve(qp, warm, kept_setup)
+    sol, status, iters = solve(qp, warm, kept_setup, start)
     return dict(step=t_step, jac=t_jac, build=t_build, solve=t_solve, iters=int(iters),
                 status=int(status), qp=_np(qp), x=np.asarray(sol.x))
 

@@ -53,6 +53,12 @@ def cho_solve(L: jax.Array, b: jax.Array) -> jax.Array:
 
 
 @one_at_a_time
+def solve_lower(L: jax.Array, b: jax.Array) -> jax.Array:
+    """:math:`x = L^{-1} b` for a lower triangular ``L``."""
+    return jax.scipy.linalg.solve_triangular(L, b, lower=True)
+
+
+@one_at_a_time
 def solve(A: jax.Array, b: jax.Array) -> jax.Array:
     """:math:`x = A^{-1} b` (LU with partial pivoting)."""
     return jnp.linalg.solve(A, b)

@@ -43,7 +43,18 @@ from jaxilc._qp import (
     unscale_solution,
 )
 from jaxilc._schedules import as_schedule, power_decay
-from jaxilc._solver import Bands, QPSolver, Setup, Status, as_solver, setup, solve_qp
+from jaxilc._solver import (
+    Bands,
+    QPSolver,
+    Setup,
+    Status,
+    WorkingSet,
+    as_solver,
+    empty_working_set,
+    setup,
+    slots,
+    solve_qp_from,
+)
 
 Plant = Callable[[jax.Array], jax.Array]
 
@@ -61,7 +72,9 @@ class KeptQP(NamedTuple):
 
 class ILCState(NamedTuple):
     """Policy state: ``u`` ``(N, m_u)``, ``p`` ``(N, m)``, multipliers, steps taken ``k``;
-    ``kept`` is the QP data a constant Jacobian fixes (``None`` when it changes)."""
+    ``kept`` is the QP data a constant Jacobian fixes (``None`` when it changes) and
+    ``working_set`` the last QP's final active set and factor, which starts the next QP when
+    the active-set backend solves with a kept set-up (``None`` otherwise)."""
 
     u: jax.Array
     p: jax.Array
@@ -69,6 +82,7 @@ class ILCState(NamedTuple):
     sigma: jax.Array
     k: jax.Array
     kept: KeptQP | None = None
+    working_set: WorkingSet | None = None
 
 
 class StepInfo(NamedTuple):
@@ -224,13 +238,19 @@ class SQPILC:
         return self._init(u0, y0)
 
     def _init(self, u0: jax.Array, y0: jax.Array) -> ILCState:
+        kept = self._keep(u0) if self.constant_jacobian else None
+        n_rows = self._n_rows(u0.shape[1])
+        working_set = None
+        if kept is not None and kept.setup is not None:
+            working_set = empty_working_set(slots(u0.size, n_rows + u0.size, self.solver.max_active))
         return ILCState(
             u=u0,
             p=y0,
             lam=jnp.zeros(y0.size),
-            sigma=jnp.zeros(self._n_rows(u0.shape[1])),
+            sigma=jnp.zeros(n_rows),
             k=jnp.zeros((), jnp.int32),
-            kept=self._keep(u0) if self.constant_jacobian else None,
+            kept=kept,
+            working_set=working_set,
         )
 
     def _jacobian_at(self, u: jax.Array) -> jax.Array:
@@ -308,34 +328,40 @@ class SQPILC:
         """The QP step ``(Δu, Δp, λ*, σ*)`` at ``state`` for measurement ``y``, with status
         and solver iterations; ``solver`` overrides the policy's (e.g. to compare backends);
         where ``active`` is False no QP is solved (a converged member of a batch)."""
+        step, status, iters, _ = self._solve_subproblem(state, y, solver, active)
+        return step, status, iters
+
+    def _solve_subproblem(self, state, y, solver=None, active=None):
         solver = self.solver if solver is None else as_solver(solver)
         if solver.in_xla and self.formulation == "full":
             raise ValueError(f"solver {solver.backend!r} cannot solve the full form (singular P)")
         u, p = state.u, state.p
         qp, F = self.build_subproblem(state, y)
         warm = self._warm(state, u.size)
+        working_set = None
         if solver.scaling:
             qp_s, scaling = ruiz_equilibrate(qp)
-            sol, status, iters = solve_qp(qp_s, solver, scale_solution(warm, scaling), active=active)
+            sol, status, iters, _ = solve_qp_from(qp_s, solver, scale_solution(warm, scaling), active=active)
             sol = unscale_solution(sol, scaling)
         elif solver.in_xla:
-            kept = state.kept
-            sol, status, iters = solve_qp(
-                qp, solver, warm, kept=None if kept is None else kept.setup,
-                bands=self._bands(u.shape[1]), active=active,
+            kept = None if state.kept is None else state.kept.setup
+            start = state.working_set if kept is not None and solver.warm_start else None
+            sol, status, iters, working_set = solve_qp_from(
+                qp, solver, warm, kept=kept, bands=self._bands(u.shape[1]), active=active, start=start,
             )
+            working_set = working_set if start is not None else state.working_set
         else:
-            sol, status, iters = solve_qp(qp, solver, warm, active=active)
+            sol, status, iters, _ = solve_qp_from(qp, solver, warm, active=active)
         if self.formulation == "condensed":
             step = step_from_condensed(self.problem, sol, u, p, y, F)
         else:
             step = step_from_full(self.problem, sol, u.size)
-        return step, status, iters
+        return step, status, iters, working_set
 
     def _step(self, state: ILCState, y: jax.Array, active=None) -> tuple[ILCState, StepInfo]:
         measured = jnp.all(jnp.isfinite(y))
         y = jnp.where(measured, y, state.p)
-        step, status, iters = self.solve_subproblem(state, y, active=active)
+        step, status, iters, working_set = self._solve_subproblem(state, y, active=active)
         status = jnp.where(measured, status, jnp.int32(Status.BAD_MEASUREMENT))
         ok = status == Status.SOLVED
         keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731  (a failed step never enters)
@@ -348,6 +374,7 @@ class SQPILC:
             sigma=keep(step.sigma, state.sigma),
             k=state.k + ok.astype(state.k.dtype),
             kept=state.kept,
+            working_set=jax.tree.map(keep, working_set, state.working_set),
         )
         norm = jnp.sqrt(jnp.sum(du**2) + jnp.sum(dp**2))
         return state, StepInfo(du, dp, norm, eta, status, iters)

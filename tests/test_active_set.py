@@ -243,3 +243,62 @@ def test_rows_as_basis_atoms_and_the_gram_matrix():
         assert int(status) == 0
         np.testing.assert_allclose(sol.x, plain.x, rtol=1e-10, atol=1e-13)
     assert np.sum(np.abs(np.asarray(plain.z)) > 0) >= 3
+
+
+def test_schur_factor_updates_equal_a_fresh_factorisation():
+    """Bordering (a slot joins) and the rank-one update after a slot leaves give the
+    Cholesky factor of the new masked S, as a fresh factorisation does."""
+    from jaxilc._solver._active_set import _drop_slot, _factor
+
+    rng = np.random.default_rng(3)
+    k, r = 9, 6  # slots, of which the first r are used
+    M = rng.standard_normal((k, k + 2))
+    S = jnp.asarray(M @ M.T)
+    used = jnp.arange(k) < r
+    L = _factor(S, used)
+    for j in (0, 2, r - 1):
+        idx = jnp.where(used, jnp.arange(k), -1)
+        L2, S2, (idx2,) = _drop_slot(L, S, j, [(idx, -1)])
+        assert list(np.asarray(idx2)) == [i for i in range(r) if i != j] + [-1] * (k - r + 1)
+        np.testing.assert_allclose(L2, _factor(S2, idx2 >= 0), rtol=0, atol=1e-12)
+    # bordering slot r: w = L^-1 c, pivot S_rr - |w|^2
+    w = np.linalg.solve(np.asarray(L), np.where(used, S[:, r], 0.0))
+    L_add = np.asarray(L).copy()
+    L_add[r] = np.where(np.arange(k) < r, w, 0.0)
+    L_add[r, r] = np.sqrt(S[r, r] - w[:r] @ w[:r])
+    np.testing.assert_allclose(L_add, _factor(S, jnp.arange(k) <= r), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("gram", [True, False])
+def test_a_chain_of_qps_from_the_last_working_set(gram):
+    """QPs with one P and one set of rows, each started from the previous one's working set
+    (as the policy does for a linear model): every solution matches Clarabel, the hot starts
+    take fewer iterations than cold ones, and the factor carried through 25 QPs still equals
+    a fresh factorisation of its S."""
+    from jaxilc._solver import empty_working_set, slots, solve_qp_from
+    from jaxilc._solver._active_set import _factor
+
+    base = random_qp(5, n=24, m=40, n_eq=1)
+    kept = setup(base, gram=gram)
+    rng = np.random.default_rng(1)
+    ws = empty_working_set(slots(24, 1 + 40 + 24, None))
+    solve = jax.jit(lambda qp, ws: solve_qp_from(qp, AS, kept=kept, start=ws))
+    hot, cold = [], []
+    for i in range(25):
+        qp = base._replace(q=base.q + 2.0 * jnp.asarray(rng.standard_normal(24)),
+                           u=base.u + 0.1 * i / 25)
+        sol, status, iters, ws = solve(qp, ws)
+        _, _, it_cold = jaxilc.solve_qp(qp, AS, kept=kept)
+        assert int(status) == 0
+        hot.append(int(iters))
+        cold.append(int(it_cold))
+        if i % 6 == 0:
+            ref, _, _ = jaxilc.solve_qp(qp, CLARABEL)
+            np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
+        stat, prim, wrong_sign, comp = kkt_residuals(qp, sol)
+        assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-9
+    assert sum(hot[1:]) < sum(cold[1:])
+    used = ws.idx >= 0
+    assert int(used.sum()) >= 3
+    np.testing.assert_allclose(ws.L, _factor(ws.S, used), rtol=0, atol=1e-10 * float(jnp.abs(ws.S).max()))
+    assert (ws.Y is None) == gram

@@ -37,10 +37,11 @@ import numpy as np
 from jaxilc import _linalg
 from jaxilc._qp import QP, QPSolution
 from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
-from jaxilc._solver._active_set import Bands, Setup, setup
+from jaxilc._solver._active_set import Bands, Setup, WorkingSet, empty_working_set, setup, slots
 from jaxilc._solver._status import Status
 
-__all__ = ["Bands", "QPSolver", "Setup", "Status", "as_solver", "setup", "solve_qp"]
+__all__ = ["Bands", "QPSolver", "Setup", "Status", "WorkingSet", "as_solver", "empty_working_set",
+           "setup", "slots", "solve_qp", "solve_qp_from"]
 
 _XLA_BACKENDS = ("active_set",)
 _DEFAULT_TOL = {"active_set": 1e-11}
@@ -207,34 +208,34 @@ def _callback(cfg: QPSolver, qp: QP, warm: QPSolution, active):
     )
 
 
-def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active):
+def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, start):
     n_eq, m = qp.b.shape[0], qp.l.shape[0]
     kept = setup(qp, bands) if kept is None else kept
     warm_z = jnp.concatenate([warm.y, warm.z, warm.z_box])
     if not cfg.warm_start:
         warm_z = jnp.zeros_like(warm_z)
-    x, z, code, iters = _active_set.solve(
-        qp, warm_z, kept, active, bands=bands, max_iter=int(cfg.max_iter), rtol=cfg.tolerance,
-        max_active=cfg.max_active,
+    x, z, code, iters, working_set = _active_set.solve(
+        qp, warm_z, kept, active, start=start, bands=bands, max_iter=int(cfg.max_iter),
+        rtol=cfg.tolerance, max_active=cfg.max_active,
     )
     sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
-    return sol, code, iters
+    return sol, code, iters, working_set
 
 
 # -- differentiable solve ------------------------------------------------------------------
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _solve_diff(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active):
+def _solve_diff(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, start):
     if cfg.in_xla:
-        sol, status, iters = _xla_solve(cfg, bands, qp, warm, kept, active)
+        sol, status, iters, working_set = _xla_solve(cfg, bands, qp, warm, kept, active, start)
     else:
-        sol, status, iters = _callback(cfg, qp, warm, active)
-    return sol, status.astype(jnp.float64), iters.astype(jnp.float64)
+        (sol, status, iters), working_set = _callback(cfg, qp, warm, active), start
+    return sol, status.astype(jnp.float64), iters.astype(jnp.float64), working_set
 
 
-def _solve_fwd(cfg, bands, qp, warm, kept, active):
-    out = _solve_diff(cfg, bands, qp, warm, kept, active)
+def _solve_fwd(cfg, bands, qp, warm, kept, active, start):
+    out = _solve_diff(cfg, bands, qp, warm, kept, active, start)
     return out, (qp, out[0])
 
 
@@ -274,8 +275,9 @@ def _solve_bwd(cfg, bands, res, cot):
         lb=g_lo[n_in:],
         ub=g_hi[n_in:],
     )
-    # The kept is P's inverse: its influence is P's, already in grad_qp.P.
-    return grad_qp, None, None, None
+    # The kept is P's inverse: its influence is P's, already in grad_qp.P; the working set
+    # only chooses the path to the same solution.
+    return grad_qp, None, None, None, None
 
 
 _solve_diff.defvjp(_solve_fwd, _solve_bwd)
@@ -302,6 +304,14 @@ def solve_qp(
     leading rows of ``C`` (:class:`Bands`). ``active`` (bool, default True) skips the solve
     where False: the solution is zeros, no solver iteration is spent on it.
     """
+    sol, status, iters, _ = solve_qp_from(qp, solver, warm, kept=kept, bands=bands, active=active)
+    return sol, status, iters
+
+
+def solve_qp_from(qp: QP, solver, warm=None, *, kept=None, bands=None, active=None, start=None):
+    """:func:`solve_qp` that also starts from, and returns, a :class:`WorkingSet` (the
+    ``"active_set"`` backend with a ``kept`` set-up: the previous QP's final active set and
+    its factor; ``None`` otherwise, and for the other backends)."""
     cfg = as_solver(solver)
     if warm is None:
         warm = QPSolution.zeros_like(qp)
@@ -309,7 +319,9 @@ def solve_qp(
     active = jnp.ones((), bool) if active is None else jnp.asarray(active, bool)
     if kept is not None:
         kept = jax.lax.stop_gradient(kept)
-    sol, status, iters = _solve_diff(cfg, bands, qp, warm, kept, active)
+    if start is not None:
+        start = jax.lax.stop_gradient(start)
+    sol, status, iters, working_set = _solve_diff(cfg, bands, qp, warm, kept, active, start)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in sol]))
     status = jnp.where(finite, status.astype(jnp.int32), jnp.int32(Status.SOLVER_ERROR))
-    return sol, status, iters.astype(jnp.int32)
+    return sol, status, iters.astype(jnp.int32), working_set

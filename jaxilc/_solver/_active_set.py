@@ -244,6 +244,7 @@ class _State(NamedTuple):
     side: jax.Array  # (k,) +1 upper / -1 lower bound active
     mu: jax.Array  # (k,) multipliers >= 0 of the signed normals
     S: jax.Array  # (k, k) NA H NA^T (NA: the signed normalised normals of the slots)
+    Y: jax.Array | None  # (k, n) NA H, kept only without a shared H (see WorkingSet)
     L: jax.Array  # (k, k) Cholesky factor of S on the used slots (identity elsewhere)
     in_set: jax.Array  # (m_total,) bool: row is active
     pend: jax.Array  # () row being added, -1 if none
@@ -302,7 +303,7 @@ def _rank_one_update(L, v):
     :math:`M_{ij} = w_i\beta_j` (:math:`i > j`), :math:`\beta_j = w_j/\sqrt{t_j t_{j-1}}`,
     :math:`t_j = 1 + \sum_{l \le j} w_l^2`, and :math:`L' = LM` costs :math:`O(k^2)`
     (Gill, Golub, Murray and Saunders 1974)."""
-    w = jax.scipy.linalg.solve_triangular(L, v, lower=True)
+    w = _linalg.solve_lower(L, v)
     t = 1.0 + jax.lax.associative_scan(jnp.add, w**2)  # (XLA's cumsum is quadratic on the CPU)
     t_prev = jnp.concatenate([jnp.ones(1, t.dtype), t[:-1]])
     Lw = L * w[None, :]
@@ -310,12 +311,11 @@ def _rank_one_update(L, v):
     return jnp.tril(L * jnp.sqrt(t / t_prev)[None, :] + after * (w / jnp.sqrt(t * t_prev))[None, :])
 
 
-@_linalg.one_at_a_time
 def _drop_slot(L, S, j, vectors):
     r"""Slot ``j`` leaves: the slots after it move down one (the free one goes last), and
     the factor loses row and column ``j``; the rows below then need
     :math:`L_{33}'L_{33}'^\top = L_{33}L_{33}^\top + l_{32}l_{32}^\top` (:func:`_rank_one_update`).
-    ``vectors``: ``(array, value for the freed slot)`` pairs, permuted alike."""
+    ``vectors``: ``(array, value for the freed slot)`` pairs, their rows permuted alike."""
     k = L.shape[0]
     pos = jnp.arange(k)
     perm = jnp.where(pos < j, pos, pos + 1).at[k - 1].set(j)
@@ -323,18 +323,8 @@ def _drop_slot(L, S, j, vectors):
     Ls = L[perm][:, perm]
     v = jnp.where(last, 0.0, Ls[:, k - 1])
     Ls = jnp.where(last[None, :] | last[:, None], jnp.where(last[None, :] & last[:, None], 1.0, 0.0), Ls)
-    moved = [jnp.where(last, fill, a[perm]) for a, fill in vectors]
+    moved = [jnp.where(last.reshape(-1, *(1,) * (a.ndim - 1)), fill, a[perm]) for a, fill in vectors]
     return _rank_one_update(Ls, v), S[perm][:, perm], moved
-
-
-def _compact(L, S, used, vectors):
-    """Slots in use first (stable), the factor refactored when anything moved."""
-    perm = jnp.argsort(~used, stable=True)
-    moved = jnp.any(perm != jnp.arange(perm.shape[0]))
-    S = S[perm][:, perm]
-    used = used[perm]
-    L = jax.lax.cond(moved, _factor, lambda S, used: L, S, used)
-    return L, S, used, [a[perm] for a in vectors]
 
 
 def _schur_solve(L, used, rhs):
@@ -350,45 +340,98 @@ def slots(n: int, m_total: int, max_active: int | None) -> int:
     return min(cap, max(128, n // 4) if max_active is None else max_active)
 
 
+class WorkingSet(NamedTuple):
+    r"""An active set to start from: the row in each slot (``-1`` free; the used slots lead),
+    its side (+1 upper, -1 lower bound), :math:`S = N_\mathcal A H N_\mathcal A^\top` and the
+    Cholesky factor of :math:`S` (identity on the free slots). :func:`solve` returns its
+    final one; it starts the next QP with the same ``P`` and rows at no set-up cost.
+    ``Y`` :math:`= N_\mathcal A H` ``(k, n)`` when the set-up has no Gram matrix (a per-QP
+    ``P``: products with the slots go through ``Y`` instead of two triangular solves)."""
+
+    idx: jax.Array
+    side: jax.Array
+    S: jax.Array
+    L: jax.Array
+    Y: jax.Array | None = None
+
+
+def empty_working_set(k: int, dtype=jnp.float64) -> WorkingSet:
+    """No row active, ``k`` slots (see :func:`slots`)."""
+    return WorkingSet(jnp.full(k, -1, jnp.int32), jnp.ones(k, dtype), jnp.zeros((k, k), dtype),
+                      jnp.eye(k, dtype=dtype))
+
+
+def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
+    """The rows with a nonzero multiplier in ``warm_z`` (its sign gives the side), with
+    their :math:`S` and its factor."""
+    m_total = warm_z.shape[0]
+    mag = jnp.abs(warm_z)
+    (idx,) = jnp.nonzero(mag > 1e-9 * jnp.max(mag, initial=0.0), size=k, fill_value=m_total)
+    used = idx < m_total
+    idx = jnp.minimum(idx, m_total - 1)
+    side = jnp.where(warm_z[idx] > 0, 1.0, -1.0)
+    norms = kept.norms
+    NA = jnp.where(used[:, None], side[:, None] * rows.gather(idx) / norms[idx][:, None], 0.0)
+    Y = _solve_rows(kept, rows, idx, jnp.where(used, side / norms[idx], 0.0), NA)
+    S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
+    return WorkingSet(jnp.where(used, idx, -1).astype(jnp.int32), side, S, _factor(S, used),
+                      Y.T if kept.gram is None else None)
+
+
 def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
-          bands: Bands | None = None, max_iter: int = 1000, rtol: float = 1e-11,
-          max_active: int | None = None, max_prox: int = 200):
+          start: WorkingSet | None = None, bands: Bands | None = None, max_iter: int = 1000,
+          rtol: float = 1e-11, max_active: int | None = None, max_prox: int = 200):
     r"""Solve one QP (vmap for batches). ``warm_z`` ``(n_eq + m + n,)``: multipliers of a
-    previous solve (their signs give the starting active set). Returns ``(x, z, code,
-    iterations)`` with ``z`` over ``[A; C; I]`` (positive at an upper bound).
+    previous solve (their signs give the starting active set), unless ``start``, the
+    :class:`WorkingSet` of a previous solve with the same ``P`` and rows, is given. Returns
+    ``(x, z, code, iterations, working_set)`` with ``z`` over ``[A; C; I]`` (positive at an
+    upper bound).
 
     A semi-definite ``P`` (``kept.rho > 0``) is solved by proximal point iterations
     :math:`x_{j+1} = \arg\min \tfrac12 x^\top P x + q^\top x + \tfrac\rho2\|x - x_j\|^2`
     over the same rows, each hot-started from the last, until
     :math:`\|x_{j+1} - x_j\|_\infty \le 10\,\mathrm{rtol}\,\max(\|x_{j+1}\|_\infty, \mathrm{rtol})`
     (``MAX_ITER`` after ``max_prox`` of them, e.g. for an unbounded QP)."""
-    inner = functools.partial(_solve_definite, qp, kept, bands=bands, rtol=rtol, max_active=max_active)
+    rows = _Rows(qp.A, qp.C, kept.dense, bands)
+    if start is None:
+        n = qp.q.shape[0]
+        start = _set_from_multipliers(rows, kept, warm_z, slots(n, warm_z.shape[0], max_active))
+    elif kept.gram is not None:
+        start = start._replace(Y=None)  # products with the slots use the shared H
+    elif start.Y is None:
+        idx = jnp.maximum(start.idx, 0)
+        NA = jnp.where((start.idx >= 0)[:, None],
+                       start.side[:, None] * rows.gather(idx) / kept.norms[idx][:, None], 0.0)
+        start = start._replace(Y=kept.solve_P(NA.T).T)
+    inner = functools.partial(_solve_definite, qp, kept, rows, rtol=rtol)
     prox = kept.rho > 0
 
     def running(c):
-        _, _, code, iters, j, moved = c
+        _, _, code, iters, j, moved, _ = c
         more = prox & active & (code == SOLVED) & moved & (j < max_prox) & (iters < max_iter)
         return (j == 0) | more
 
     def again(c):  # the first pass is the plain solve (x = 0, or rho = 0): one copy of the loop
-        x, z, _, iters, j, _ = c
-        x1, z1, code, it = inner(qp.q - kept.rho * x, z, active, max_iter - iters)
+        x, _, _, iters, j, _, ws = c
+        x1, z1, code, it, ws = inner(qp.q - kept.rho * x, ws, active, max_iter - iters)
         moved = jnp.max(jnp.abs(x1 - x)) > 10 * rtol * jnp.maximum(jnp.max(jnp.abs(x1)), rtol)
-        return x1, z1, code, iters + it, j + 1, moved
+        return x1, z1, code, iters + it, j + 1, moved, ws
 
-    start = (jnp.zeros_like(qp.q), warm_z, jnp.int32(SOLVED), jnp.int32(0), jnp.int32(0), True)
-    x, z, code, iters, _, moved = jax.lax.while_loop(running, again, start)
+    init = (jnp.zeros_like(qp.q), jnp.zeros_like(warm_z), jnp.int32(SOLVED), jnp.int32(0),
+            jnp.int32(0), True, start)
+    x, z, code, iters, _, moved, ws = jax.lax.while_loop(running, again, init)
     code = jnp.where(prox & active & moved & (code == SOLVED), MAX_ITER, code)
-    return x, z, code, iters
+    ws = jax.tree.map(lambda a, b: jnp.where(active, a, b), ws, start)
+    return x, z, code, iters, ws
 
 
-def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active: jax.Array,
-                    max_iter, *, bands: Bands | None, rtol: float, max_active: int | None):
-    """The dual active-set method for ``P + rho I`` (``kept``) and linear term ``q``."""
+def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: WorkingSet,
+                    active: jax.Array, max_iter, *, rtol: float):
+    """The dual active-set method for ``P + rho I`` (``kept``) and linear term ``q``, from
+    the working set ``start``."""
     n_eq, m, n = qp.A.shape[0], qp.C.shape[0], qp.q.shape[0]
     m_total = n_eq + m + n
     dtype = qp.q.dtype
-    rows = _Rows(qp.A, qp.C, kept.dense, bands)
     norms = kept.norms
     lo = jnp.concatenate([qp.b, qp.l, qp.lb]) / norms
     hi = jnp.concatenate([qp.b, qp.u, qp.ub]) / norms
@@ -411,42 +454,45 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
             side * w / norms[jnp.maximum(idx, 0)], mode="drop")
         return rows.rmatvec(z)
 
-    # -- hot start: the warm active set, pruned until its multipliers are >= 0 ------------
-    k0 = slots(n, m_total, max_active)
-    mag = jnp.abs(warm_z)
-    (idx,) = jnp.nonzero(mag > 1e-9 * jnp.max(mag, initial=0.0), size=k0, fill_value=m_total)
-    used = (idx < m_total) & active
-    idx = jnp.minimum(idx, m_total - 1)
-    side = jnp.where(warm_z[idx] > 0, 1.0, -1.0)
-    used &= jnp.isfinite(bound_of(idx, side))
-    NA = side[:, None] * rows.gather(idx) / norms[idx][:, None]
-    NA = jnp.where(used[:, None], NA, 0.0)
-    Y = _solve_rows(kept, rows, idx, jnp.where(used, side / norms[idx], 0.0), NA)
-    S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
-    beta = jnp.where(used, bound_of(idx, side), 0.0)
-    rhs = NA @ x0 - beta
+    # -- hot start: the working set, pruned until its multipliers are >= 0 ---------------
+    idx, side, S, L, Y = start
+    k0 = idx.shape[0]
+    idx = jnp.where(active, idx, -1)
+    used = idx >= 0
+    bound = bound_of(jnp.maximum(idx, 0), side)
+    bad = used & ~jnp.isfinite(bound)  # a row whose bound went away leaves first
+    rhs = normals_times(x0, idx, side) - jnp.where(used & ~bad, bound, 0.0)
 
-    def prune(c):
-        used, L, _, _ = c
+    def prune(c):  # drop the most negative multiplier, one at a time
+        idx, side, S, L, rhs, bad, Y, _, _ = c
+        used = idx >= 0
         mu = _schur_solve(L, used, rhs)
-        neg = used & (mu < 0)
-        used = used & ~neg
-        L = jax.lax.cond(jnp.any(neg), _factor, lambda S, used: L, S, used)
-        return used, L, mu, jnp.any(neg)
+        score = jnp.where(bad, -jnp.inf, jnp.where(used, mu, jnp.inf))
+        j = jnp.argmin(score)
+        drop = used[j] & (score[j] < 0)
+        rest = [(idx, -1), (side, 1.0), (rhs, 0.0), (bad, False)] + ([] if Y is None else [(Y, 0.0)])
+        L2, S2, moved = _drop_slot(L, S, j, rest)
+        new = (*moved[:2], S2, L2, *moved[2:4], None if Y is None else moved[4])
+        old = (idx, side, S, L, rhs, bad, Y)
+        return (*jax.tree.map(lambda a, b: jnp.where(drop, a, b), new, old), mu, drop)
 
-    L = _factor(S, used)
-    used, L, mu, _ = jax.lax.while_loop(lambda c: c[3], prune, (used, L, jnp.zeros(k0, dtype), True))
+    idx, side, S, L, _, _, Y, mu, _ = jax.lax.while_loop(
+        lambda c: c[-1], prune, (idx, side, S, L, rhs, bad, Y, jnp.zeros(k0, dtype), True))
+    used = idx >= 0
     well = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diagonal(L)) ** 2 > 1e-13 * jnp.max(jnp.diagonal(S), initial=1.0))
     used &= well  # an ill-conditioned warm set: start cold
     L = jnp.where(well, L, jnp.eye(k0, dtype=dtype))
     mu = jnp.where(used, mu, 0.0)
     idx = jnp.where(used, idx, -1)
-    x = x0 - Y @ mu
-    L, S, used, (idx, side, mu) = _compact(L, S, used, [idx, side, mu])
+
+    def h_normals_t(w, idx, side, Y):  # H N_A^T w
+        return w @ Y if Y is not None else kept.solve_P(normals_t_times(w, idx, side))
+
+    x = x0 - h_normals_t(mu, idx, side, Y)
     in_set = jnp.zeros(m_total, bool).at[jnp.where(used, idx, m_total)].set(True, mode="drop")
     zero_n = jnp.zeros(n, dtype)
     state = _State(
-        x=x, idx=idx, side=side, mu=mu, S=S, L=L, in_set=in_set,
+        x=x, idx=idx, side=side, mu=mu, S=S, Y=Y, L=L, in_set=in_set,
         pend=jnp.int32(-1), pend_side=jnp.asarray(1.0, dtype), mu_p=jnp.asarray(0.0, dtype),
         y_p=zero_n, col_p=jnp.zeros(k0, dtype), d_p=jnp.asarray(1.0, dtype), it=jnp.int32(0),
         code=jnp.int32(jnp.where(kept.ok, jnp.where(inverted, INFEASIBLE, SOLVED), ERROR)),
@@ -472,9 +518,9 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         y_new = _solve_rows(kept, rows, p[None], (s_new / norms[p])[None],
                             s_new * rows.gather(p[None]) / norms[p])[:, 0]
         y_p = jnp.where(new, y_new, st.y_p)
-        if kept.gram is None:
-            gy = rows.matvec(y_new) / norms
-            col_new, d_new = at_slots(gy, st.idx, st.side), s_new * gy[p]
+        if st.Y is not None:  # N_A H n_new and n_new^T H n_new
+            n_new = s_new * rows.gather(p[None])[0] / norms[p]
+            col_new, d_new = jnp.where(used, st.Y @ n_new, 0.0), jnp.dot(n_new, y_new)
         else:
             col_new, d_new = _gram_column(kept, rows, st.idx, jnp.where(used, st.side / norms[jnp.maximum(st.idx, 0)], 0.0),
                                           p, s_new / norms[p])
@@ -482,7 +528,7 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         d_p = jnp.where(new, d_new, st.d_p)
         # 2. one step towards it: dx = H (n_p - N_A^T r), n_p^T dx = d_p - col_p^T r
         w, r = _forward_back(st.L, used, col_p)
-        dx = y_p - kept.solve_P(normals_t_times(r, st.idx, st.side))
+        dx = y_p - h_normals_t(r, st.idx, st.side, st.Y)
         theta = d_p - jnp.dot(w, w)  # = d_p - col_p^T r
         reach = theta > 1e-14 * jnp.maximum(d_p, 1e-300)
         v = pend_side * g[pend] - bound_of(pend, pend_side)
@@ -507,8 +553,12 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         col = col_p.at[free].set(d_p)
         S_add = st.S.at[:, free].set(col).at[free, :].set(col)
         L_add = st.L.at[free].set(w.at[free].set(jnp.sqrt(jnp.maximum(theta, 0.0))))  # bordering
-        L_drop, S_drop, (idx_drop, side_drop, mu_drop, col_drop) = _drop_slot(
-            st.L, st.S, j, [(st.idx, -1), (st.side, 1.0), (mu, 0.0), (col_p, 0.0)])
+        rest = [(st.idx, -1), (st.side, 1.0), (mu, 0.0), (col_p, 0.0)]
+        L_drop, S_drop, moved = _drop_slot(st.L, st.S, j, rest + ([] if st.Y is None else [(st.Y, 0.0)]))
+        idx_drop, side_drop, mu_drop, col_drop = moved[:4]
+        Y = None
+        if st.Y is not None:
+            Y = jnp.where(do_add, st.Y.at[free].set(y_p), jnp.where(do_drop, moved[4], st.Y))
         S = jnp.where(do_add, S_add, jnp.where(do_drop, S_drop, st.S))
         L = jnp.where(do_add, L_add, jnp.where(do_drop, L_drop, st.L))
         idx = jnp.where(do_add, st.idx.at[free].set(pend), jnp.where(do_drop, idx_drop, st.idx))
@@ -524,7 +574,7 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
         done = (optimal | infeasible | (it >= max_iter)) & ~overflow
         done |= ~jnp.all(jnp.isfinite(x))
         code = jnp.where(jnp.all(jnp.isfinite(x)), code, ERROR)
-        return _State(x, idx, side, mu, S, L, in_set,
+        return _State(x, idx, side, mu, S, Y, L, in_set,
                       jnp.where(do_add | optimal, -1, pend).astype(jnp.int32), pend_side, mu_p,
                       y_p, col_p, d_p, it, code.astype(jnp.int32), done, overflow)
 
@@ -534,24 +584,25 @@ def _solve_definite(qp: QP, kept: Setup, q: jax.Array, warm_z: jax.Array, active
     def finish(st):
         """Re-solve the final active set and refine once with P itself."""
         used = st.idx >= 0
-        L = _factor(st.S, used)  # afresh: the updated factor carries the updates' round-off
+        L = st.L
         beta = jnp.where(used, bound_of(jnp.maximum(st.idx, 0), st.side), 0.0)
         mu = _schur_solve(L, used, normals_times(x0, st.idx, st.side) - beta)
-        x = x0 - kept.solve_P(normals_t_times(mu, st.idx, st.side))
+        x = x0 - h_normals_t(mu, st.idx, st.side, st.Y)
         r1 = qp.P @ x + kept.rho * x + q + normals_t_times(mu, st.idx, st.side)
         r2 = jnp.where(used, normals_times(x, st.idx, st.side) - beta, 0.0)
-        dmu = _schur_solve(L, used, r2 - normals_times(kept.solve_P(r1), st.idx, st.side))
+        h_r1 = st.Y @ r1 if st.Y is not None else normals_times(kept.solve_P(r1), st.idx, st.side)
+        dmu = _schur_solve(L, used, r2 - h_r1)
         x = x - kept.solve_P(r1 + normals_t_times(dmu, st.idx, st.side))
         mu = mu + dmu
         z = jnp.zeros(m_total, dtype).at[jnp.where(used, st.idx, m_total)].add(
             jnp.where(used, st.side * mu / norms[jnp.maximum(st.idx, 0)], 0.0), mode="drop")
         finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(z))
         code = jnp.where(finite & st.done, st.code, ERROR)
-        return x, z, code, st.it
+        return x, z, code, st.it, WorkingSet(st.idx, st.side, st.S, L, st.Y)
 
     state = jax.lax.while_loop(running, body, state)
-    x, z, code, iters = finish(state)
+    x, z, code, iters, ws = finish(state)
     x = jnp.where(active, x, 0.0)
     z = jnp.where(active, z, 0.0)
     code = jnp.where(active, code, SOLVED)
-    return x, z, code, iters
+    return x, z, code, iters, ws
