@@ -242,7 +242,8 @@ class SQPILC:
         n_rows = self._n_rows(u0.shape[1])
         working_set = None
         if kept is not None and kept.setup is not None:
-            working_set = empty_working_set(slots(u0.size, n_rows + u0.size, self.solver.max_active))
+            k = slots(u0.size, n_rows + u0.size, self.solver.max_active)
+            working_set = empty_working_set(k, None if kept.setup.gram is not None else u0.size)
         return ILCState(
             u=u0,
             p=y0,

@@ -177,9 +177,12 @@ def test_bands_are_the_difference_rows(linear_system):
     np.testing.assert_allclose(with_bands.x, plain.x, rtol=1e-10, atol=1e-14)
 
 
-def test_kept_setup_equals_rebuilding_and_the_reference(linear_system):
-    """A constant Jacobian kept for the run gives the steps of a Jacobian recomputed each
-    QP, and the rms curve of the ProxSuite path within 0.1 %."""
+def test_kept_setup_equals_rebuilding_and_the_reference(linear_system, monkeypatch):
+    """A constant Jacobian kept for the run (with and without the Gram matrix, which large
+    problems skip) gives the steps of a Jacobian recomputed each QP, and the rms curve of
+    the ProxSuite path within 0.1 %."""
+    from jaxilc._solver import _active_set
+
     problem, plant, G, _ = linear_system
     u0 = problem.target
     F = jnp.asarray(G)
@@ -192,7 +195,12 @@ def test_kept_setup_equals_rebuilding_and_the_reference(linear_system):
         policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(0.8, 0.5), **kw)
         runs[name] = jaxilc.run(policy, plant, u0, 6, key=jax.random.key(1), noise_std=1e-6)
         assert np.all(np.asarray(runs[name].status) == 0), name
+    monkeypatch.setattr(_active_set, "GRAM_MAX", 0)
+    policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(0.8, 0.5), jacobian=F, solver=AS)
+    assert policy.init(u0, plant(u0)).kept.setup.gram is None
+    no_gram = jaxilc.run(policy, plant, u0, 6, key=jax.random.key(1), noise_std=1e-6)
     np.testing.assert_allclose(runs["kept"].u, runs["recomputed"].u, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(no_gram.u, runs["recomputed"].u, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(runs["kept"].rms, runs["proxsuite"].rms, rtol=1e-3)
     assert float(jnp.abs(runs["kept"].u[-1] - u0).max()) > 1e-4  # the runs did move
 

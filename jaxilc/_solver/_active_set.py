@@ -355,10 +355,12 @@ class WorkingSet(NamedTuple):
     Y: jax.Array | None = None
 
 
-def empty_working_set(k: int, dtype=jnp.float64) -> WorkingSet:
-    """No row active, ``k`` slots (see :func:`slots`)."""
+def empty_working_set(k: int, n: int | None = None, dtype=jnp.float64) -> WorkingSet:
+    """No row active, ``k`` slots (see :func:`slots`); with ``n``, room for ``Y`` (for a
+    set-up without the Gram matrix)."""
+    Y = None if n is None else jnp.zeros((k, n), dtype)
     return WorkingSet(jnp.full(k, -1, jnp.int32), jnp.ones(k, dtype), jnp.zeros((k, k), dtype),
-                      jnp.eye(k, dtype=dtype))
+                      jnp.eye(k, dtype=dtype), Y)
 
 
 def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
