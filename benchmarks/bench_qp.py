@@ -12,7 +12,8 @@ Prints, all measured in this run (each timing: warm-up first, compiled, median o
    (sparse full form, the paper's stack), ProxSuite dense, OSQP with its factorisation kept
    (set up once, then ``update`` + warm start), DAQP kept as a model, PIQP dense, and the
    relative error ``max|Δu − Δu_ref| / max|Δu_ref|`` of each against Clarabel at 1e-12.
-2. A second task: a rounded square traced at one speed (a/j limits bind at its corners),
+2. A second task: a rounded square traced at one speed (no row binds on its QPs: 0 active-set
+   iterations; a task whose a/j limits bind is still to be added),
    the nonlinear servo of ``jaxilc.demo`` as model (its Jacobian changes), at N = 157, 314,
    628 and 2000 (more laps), plus the linearised servo (constant Jacobian).
 3. Batches and studies on the letter with LM: a vmapped batch of 16 runs against 16
