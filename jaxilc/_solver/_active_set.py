@@ -24,15 +24,18 @@ What makes it cheap for ILC:
 - The set-up is an input (:func:`setup`): for a linear model it is computed once per run
   and holds :math:`H = P^{-1}` (and the rows' Gram matrix), for a changing Jacobian it is
   computed once per QP and holds only the Cholesky factor of :math:`P`. An iteration then
-  costs one solve with :math:`P` (a product with a kept :math:`H`), a Cholesky factorisation of the small
-  :math:`S` (the active set lives in ``k`` fixed slots) and one product with the rows.
-  (Updating :math:`S^{-1}` by bordering and downdating instead saved 0.35 ms of 1.1 ms
-  an iteration on the letter but drifted into wrong decisions when :math:`H` is
-  ill-conditioned, e.g. in the proximal iterations below.)
+  costs one solve with :math:`P` (a product with a kept :math:`H`), one product with the
+  rows and :math:`O(k^2)` work on the Cholesky factor of the small :math:`S` (the active
+  set lives in ``k`` fixed slots, the used ones leading): a joining row borders it, a
+  leaving one is deleted by a rank-one update (no downdate). (Updating an explicit
+  :math:`S^{-1}` by bordering and downdating drifted into wrong decisions when :math:`H` is
+  ill-conditioned, e.g. in the proximal iterations below.) With a kept :math:`H` the loop
+  holds no ``(k, n)`` array: under ``vmap`` a batch shares each product with :math:`H`.
 - The leading rows may be declared banded difference operators (:class:`Bands`): their
   products cost :math:`O(n)`, not :math:`O(n\cdot m)`.
-- Hot start: the previous QP's multipliers give the first active set (rows whose
-  multiplier is negative in the new QP are dropped until the start is dual feasible).
+- Hot start: the previous QP's :class:`WorkingSet` (same ``P`` and rows: the factor is
+  reused as is) or else its multipliers give the first active set; rows whose multiplier
+  is negative in the new QP are dropped, one at a time, until the start is dual feasible.
 - The active set lives in ``max_active`` slots (default ``max(128, n/4)``, never more
   than ``n``): a QP whose active set outgrows them stops with an error status, never
   with a wrong answer. (Slots that grow in stages, nested loops of 64, 256, … slots,
