@@ -229,6 +229,11 @@ class _Rows(NamedTuple):
         coefs = jnp.where(dense[:, None], jnp.where(t[None, :] == 0, 1.0, 0.0), coefs)
         return cols.astype(jnp.int32), coefs.astype(self.C.dtype)
 
+    def normals(self, idx, side, norms):
+        """The signed normalised rows ``side · rows[idx] / norms[idx]``, zero where ``idx < 0``."""
+        i = jnp.maximum(idx, 0)
+        return jnp.where((idx >= 0)[:, None], (side / norms[i])[:, None] * self.gather(i), 0.0)
+
     def gather(self, idx):
         """Rows ``idx`` (``(k,)`` ints into ``[A; C; I]``) as a ``(k, n)`` array."""
         n_eq, m, n = self.sizes
@@ -332,7 +337,7 @@ def _drop_slot(L, S, j, vectors):
 
 def _schur_solve(L, used, rhs):
     """:math:`S^{-1}` rhs on the used slots (zero elsewhere), ``L`` from :func:`_factor`."""
-    return jnp.where(used, _linalg.cho_solve(L, jnp.where(used, rhs, 0.0)), 0.0)
+    return _forward_back(L, used, rhs)[1]
 
 
 def slots(n: int, m_total: int, max_active: int | None) -> int:
@@ -373,14 +378,12 @@ def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
     mag = jnp.abs(warm_z)
     (idx,) = jnp.nonzero(mag > 1e-9 * jnp.max(mag, initial=0.0), size=k, fill_value=m_total)
     used = idx < m_total
-    idx = jnp.minimum(idx, m_total - 1)
-    side = jnp.where(warm_z[idx] > 0, 1.0, -1.0)
-    norms = kept.norms
-    NA = jnp.where(used[:, None], side[:, None] * rows.gather(idx) / norms[idx][:, None], 0.0)
-    Y = _solve_rows(kept, rows, idx, jnp.where(used, side / norms[idx], 0.0), NA)
+    idx = jnp.where(used, idx, -1).astype(jnp.int32)
+    side = jnp.where(warm_z[jnp.maximum(idx, 0)] > 0, 1.0, -1.0)
+    NA = rows.normals(idx, side, kept.norms)
+    Y = _solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0), NA)
     S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
-    return WorkingSet(jnp.where(used, idx, -1).astype(jnp.int32), side, S, _factor(S, used),
-                      Y.T if kept.gram is None else None)
+    return WorkingSet(idx, side, S, _factor(S, used), Y.T if kept.gram is None else None)
 
 
 def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
@@ -404,10 +407,7 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     elif kept.gram is not None:
         start = start._replace(Y=None)  # products with the slots use the shared H
     elif start.Y is None:
-        idx = jnp.maximum(start.idx, 0)
-        NA = jnp.where((start.idx >= 0)[:, None],
-                       start.side[:, None] * rows.gather(idx) / kept.norms[idx][:, None], 0.0)
-        start = start._replace(Y=kept.solve_P(NA.T).T)
+        start = start._replace(Y=kept.solve_P(rows.normals(start.idx, start.side, kept.norms).T).T)
     inner = functools.partial(_solve_definite, qp, kept, rows, rtol=rtol)
     prox = kept.rho > 0
 
@@ -520,12 +520,11 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         pend = jnp.where(new, p, st.pend)
         pend_side = jnp.where(new, s_new, st.pend_side)
         mu_p = jnp.where(new, 0.0, st.mu_p)
-        y_new = _solve_rows(kept, rows, p[None], (s_new / norms[p])[None],
-                            s_new * rows.gather(p[None]) / norms[p])[:, 0]
+        n_new = rows.normals(p[None], s_new[None], norms)
+        y_new = _solve_rows(kept, rows, p[None], (s_new / norms[p])[None], n_new)[:, 0]
         y_p = jnp.where(new, y_new, st.y_p)
         if st.Y is not None:  # N_A H n_new and n_new^T H n_new
-            n_new = s_new * rows.gather(p[None])[0] / norms[p]
-            col_new, d_new = jnp.where(used, st.Y @ n_new, 0.0), jnp.dot(n_new, y_new)
+            col_new, d_new = jnp.where(used, st.Y @ n_new[0], 0.0), jnp.dot(n_new[0], y_new)
         else:
             col_new, d_new = _gram_column(kept, rows, st.idx, jnp.where(used, st.side / norms[jnp.maximum(st.idx, 0)], 0.0),
                                           p, s_new / norms[p])
