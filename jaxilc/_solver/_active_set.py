@@ -235,14 +235,19 @@ class _Rows(NamedTuple):
         return jnp.where((idx >= 0)[:, None], (side / norms[i])[:, None] * self.gather(i), 0.0)
 
     def gather(self, idx):
-        """Rows ``idx`` (``(k,)`` ints into ``[A; C; I]``) as a ``(k, n)`` array."""
+        """Rows ``idx`` (``(k,)`` ints into ``[A; C; I]``) as a ``(k, n)`` array, built from
+        their atoms: the full ``C`` (banded rows included) is never read."""
         n_eq, m, n = self.sizes
-        rows = jax.nn.one_hot(idx - n_eq - m, n, dtype=self.C.dtype)
-        if m:
-            rows = jnp.where(((idx >= n_eq) & (idx < n_eq + m))[:, None],
-                             self.C[jnp.clip(idx - n_eq, 0, m - 1)], rows)
-        if n_eq:
-            rows = jnp.where((idx < n_eq)[:, None], self.A[jnp.clip(idx, 0, n_eq - 1)], rows)
+        cols, coefs = self.atoms(idx)
+        unit = cols < n
+        rows = jnp.zeros((idx.shape[0], n), self.C.dtype).at[
+            jnp.arange(idx.shape[0])[:, None], jnp.where(unit, cols, n)].add(
+            jnp.where(unit, coefs, 0.0), mode="drop")
+        basis = cols[:, 0] - n  # an equality or dense row: one atom of weight 1
+        for start, block in ((0, self.A), (n_eq, self.dense)):
+            if block.shape[0]:
+                inside = (basis >= start) & (basis < start + block.shape[0])
+                rows = jnp.where(inside[:, None], block[jnp.clip(basis - start, 0, block.shape[0] - 1)], rows)
         return rows
 
 
