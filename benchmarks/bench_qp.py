@@ -12,9 +12,9 @@ Prints, all measured in this run (each timing: warm-up first, compiled, median o
    (sparse full form, the paper's stack), ProxSuite dense, OSQP with its factorisation kept
    (set up once, then ``update`` + warm start), DAQP kept as a model, PIQP dense, and the
    relative error ``max|Δu − Δu_ref| / max|Δu_ref|`` of each against Clarabel at 1e-12.
-2. A second task: a rounded square traced at one speed (no row binds on its QPs: 0 active-set
-   iterations; a task whose a/j limits bind is still to be added),
-   the nonlinear servo of ``jaxilc.demo`` as model (its Jacobian changes), at N = 157, 314,
+2. A second task: a rounded square traced at one speed whose acceleration and jerk limits
+   bind (a = 5 m/s², j = 3000 m/s³ against the path's 6.6 and 2040; Ra = 1e-4; about 40–50
+   active rows a lap), the nonlinear servo of ``jaxilc.demo`` as model (its Jacobian changes), at N = 157, 314,
    628 and 2000 (more laps), plus the linearised servo (constant Jacobian).
 3. Batches and studies on the letter with LM: a vmapped batch of 16 runs against 16
    sequential runs, a 64-realization × 7-c × 50-iteration study, the compile time of
@@ -203,8 +203,9 @@ def jaxilc_split(policy, state, y, repeats):
     t_solve = median_time(lambda: solve(qp, warm, kept_setup, start), repeats)
     t_step = median_time(lambda: policy.step(state, y), repeats)
     sol, status, iters = solve(qp, warm, kept_setup, start)
+    active = int(np.sum(np.abs(np.concatenate([np.asarray(sol.z), np.asarray(sol.z_box)])) > 0))
     return dict(step=t_step, jac=t_jac, build=t_build, solve=t_solve, iters=int(iters),
-                status=int(status), qp=_np(qp), x=np.asarray(sol.x))
+                status=int(status), active=active, qp=_np(qp), x=np.asarray(sol.x))
 
 
 def workload(name, policy, plant, u0, iterations, repeats, others=True, piqp_count=2, new_matrices=False):
@@ -244,7 +245,8 @@ def workload(name, policy, plant, u0, iterations, repeats, others=True, piqp_cou
     print(f"  jaxilc step split (medians): Jacobian {1e3 * parts['jac']:.2f}, QP build"
           f"{'' if policy.constant_jacobian else ' + set-up'} {1e3 * parts['build']:.2f}, solve "
           f"{1e3 * parts['solve']:.2f}, rest {1e3 * rest:.2f} ms; active-set iterations "
-          f"{[s['iters'] for s in split]}; statuses {sorted({s['status'] for s in split})}")
+          f"{[s['iters'] for s in split]}; active rows {[s['active'] for s in split]}; "
+          f"statuses {sorted({s['status'] for s in split})}")
     return parts["step"], base
 
 
@@ -301,15 +303,16 @@ def main():
             summary[name, start] = workload(f"{name}, {start} start", policy, nl2, u0, K, R,
                                             new_matrices=name != "LM")
 
-    print("\n2. rounded square at one speed, servo plant; the nonlinear model's Jacobian changes")
+    print("\n2. rounded square at one speed, servo plant, binding a/j limits; the nonlinear model's "
+          "Jacobian changes")
     plant = servo_plant(stage.DT)
     nonlinear = servo_plant(stage.DT, friction=0.3, coupling=0.01)
     linear = servo_plant(stage.DT, friction=0.0, coupling=0.01)
     growth = {}
     for n in (157, 314, 628) + (() if args.quick else (2000,)):
         target = rounded_square(n)
-        sq = jaxilc.TrackingProblem(target, stage.DT, Qa=1e6, Ra=1e-2, v_max=2.0, a_max=2.0,
-                                    j_max=500.0, workspace=(-0.01, 0.01))
+        sq = jaxilc.TrackingProblem(target, stage.DT, Qa=1e6, Ra=1e-4, v_max=2.0, a_max=5.0,
+                                    j_max=3000.0, workspace=(-0.01, 0.01))
         big = n > 700
         for name, model, kw in (("nonlinear", nonlinear, {}), ("linear", linear, dict(constant_jacobian=True))):
             policy = jaxilc.SQPILC(sq, model, step_size=jaxilc.power_decay(1.0, 0.5), solver=FAST, **kw)

@@ -40,6 +40,40 @@ def one_at_a_time(f):
     return g
 
 
+def where_needed(f):
+    """``g(pred, state, *extra)`` = ``f(state, *extra)`` where ``pred`` holds, else ``state``
+    (``f`` returns ``state``'s structure), and ``f`` runs only where it is needed: a
+    ``lax.cond`` for one problem; under ``vmap`` (nested too) one ``cond`` on whether *any*
+    member needs it, whose members that do not take the old values. (``vmap`` of a
+    ``cond`` with a batched predicate runs both branches for every member.)"""
+
+    def plain(pred, state, extra):
+        return jax.lax.cond(pred, lambda s, e: f(s, *e), lambda s, e: s, state, extra)
+
+    g = custom_vmap(plain)
+
+    @g.def_vmap
+    def _rule(axis_size, in_batched, pred, state, extra):
+        batched_pred, batched_state, batched_extra = in_batched
+
+        def grow(a, b):
+            return a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+
+        pred = grow(pred, batched_pred)
+        state = jax.tree.map(grow, state, batched_state)
+        axes = jax.tree.map(lambda b: 0 if b else None, batched_extra)
+
+        def taken(state, pred, extra):
+            new = jax.vmap(lambda s, e: f(s, *e), in_axes=(0, axes))(state, extra)
+            return jax.tree.map(
+                lambda a, b: jnp.where(pred.reshape(-1, *(1,) * (a.ndim - 1)), a, b), new, state)
+
+        out = where_needed(taken)(jnp.any(pred), state, pred, extra)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return lambda pred, state, *extra: g(pred, state, extra)
+
+
 @one_at_a_time
 def cholesky(A: jax.Array) -> jax.Array:
     """Lower Cholesky factor :math:`L L^\\top = A` (NaN where ``A`` is not ≻ 0)."""

@@ -266,15 +266,45 @@ def test_schur_factor_updates_equal_a_fresh_factorisation():
     L = _factor(S, used)
     for j in (0, 2, r - 1):
         idx = jnp.where(used, jnp.arange(k), -1)
-        L2, S2, (idx2,) = _drop_slot(L, S, j, [(idx, -1)])
-        assert list(np.asarray(idx2)) == [i for i in range(r) if i != j] + [-1] * (k - r + 1)
-        np.testing.assert_allclose(L2, _factor(S2, idx2 >= 0), rtol=0, atol=1e-12)
+        L2, (idx2, d2) = _drop_slot(L, j, [(idx, -1), (jnp.where(used, jnp.diagonal(S), 0.0), 0.0)])
+        kept = [i for i in range(r) if i != j]
+        assert list(np.asarray(idx2)) == kept + [-1] * (k - r + 1)
+        S2 = np.zeros((k, k))
+        S2[: r - 1, : r - 1] = np.asarray(S)[np.ix_(kept, kept)]
+        np.testing.assert_allclose(L2, _factor(jnp.asarray(S2), idx2 >= 0), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(d2, np.diagonal(S2), rtol=0, atol=0)
     # bordering slot r: w = L^-1 c, pivot S_rr - |w|^2
     w = np.linalg.solve(np.asarray(L), np.where(used, S[:, r], 0.0))
     L_add = np.asarray(L).copy()
     L_add[r] = np.where(np.arange(k) < r, w, 0.0)
     L_add[r, r] = np.sqrt(S[r, r] - w[:r] @ w[:r])
     np.testing.assert_allclose(L_add, _factor(S, jnp.arange(k) <= r), rtol=0, atol=1e-12)
+
+
+def test_batched_schur_solves_equal_one_at_a_time():
+    """Under vmap the Schur solves run as substitution over the batch; each member (own
+    number of used slots, leading) gets what LAPACK gives it alone."""
+    from jaxilc._solver._active_set import _factor, _forward_back
+
+    rng = np.random.default_rng(4)
+    k, counts = 8, [0, 3, 8, 5]
+    Ls, useds, cols = [], [], []
+    for r in counts:
+        M = rng.standard_normal((k, k + 1))
+        used = jnp.arange(k) < r
+        Ls.append(_factor(jnp.asarray(M @ M.T), used))
+        useds.append(used)
+        cols.append(jnp.asarray(rng.standard_normal(k)))
+    L, used, col = jnp.stack(Ls), jnp.stack(useds), jnp.stack(cols)
+    w, r = jax.jit(jax.vmap(_forward_back))(L, used, col)
+    for i in range(len(counts)):
+        w_i, r_i = _forward_back(L[i], used[i], col[i])
+        np.testing.assert_allclose(w[i], w_i, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(r[i], r_i, rtol=1e-12, atol=1e-12)
+        S = np.asarray(L[i] @ L[i].T)[: counts[i], : counts[i]]
+        np.testing.assert_allclose(S @ np.asarray(r[i])[: counts[i]], col[i][: counts[i]], rtol=1e-10, atol=1e-10)
+    w_shared, _ = jax.vmap(_forward_back, in_axes=(None, None, 0))(L[2], used[2], col)  # L shared
+    np.testing.assert_allclose(w_shared[1], _forward_back(L[2], used[2], col[1])[0], rtol=1e-13, atol=1e-13)
 
 
 @pytest.mark.parametrize("gram", [True, False])
@@ -284,7 +314,7 @@ def test_a_chain_of_qps_from_the_last_working_set(gram):
     take fewer iterations than cold ones, and the factor carried through 25 QPs still equals
     a fresh factorisation of its S."""
     from jaxilc._solver import empty_working_set, slots, solve_qp_from
-    from jaxilc._solver._active_set import _factor
+    from jaxilc._solver._active_set import _factor, _Rows
 
     base = random_qp(5, n=24, m=40, n_eq=1)
     kept = setup(base, gram=gram)
@@ -308,5 +338,9 @@ def test_a_chain_of_qps_from_the_last_working_set(gram):
     assert sum(hot[1:]) < sum(cold[1:])
     used = ws.idx >= 0
     assert int(used.sum()) >= 3
-    np.testing.assert_allclose(ws.L, _factor(ws.S, used), rtol=0, atol=1e-10 * float(jnp.abs(ws.S).max()))
+    rows = _Rows(base.A, base.C, kept.dense, None)  # S of the final set, afresh from the rows
+    NA = rows.normals(ws.idx, ws.side, kept.norms)
+    S = NA @ jnp.linalg.solve(base.P, NA.T)
+    np.testing.assert_allclose(ws.L, _factor(S, used), rtol=0, atol=1e-10 * float(jnp.abs(S).max()))
+    np.testing.assert_allclose(ws.s_diag, jnp.where(used, jnp.diagonal(S), 0.0), rtol=1e-10, atol=0)
     assert (ws.Y is None) == gram

@@ -33,6 +33,12 @@ def test_lifted_fit_recovers_a_known_causal_linear_system():
     assert np.all(blocks[np.triu_indices(N, 1)] == 0)  # causal: block lower-triangular
     longer = rng.standard_normal((2 * N, 2))  # the model runs on trials of any length
     np.testing.assert_allclose(model(jnp.asarray(longer))[:N], truth(longer[:N]), rtol=1e-8, atol=1e-10)
+    for n in (1, lags - 2, N, 2 * N):  # the call is the lifted product, to round-off
+        x = rng.standard_normal((n, 2))
+        exact = model.matrix(n) @ x.ravel() + np.tile(model.c, n)
+        np.testing.assert_allclose(np.ravel(model(jnp.asarray(x))), exact, rtol=0, atol=1e-13 * np.abs(exact).max())
+    batch = jnp.asarray(u)  # vmap equals a loop
+    np.testing.assert_allclose(jax.vmap(model)(batch), np.stack([model(x) for x in batch]), rtol=0, atol=1e-15)
 
 
 def test_lifted_fit_rejects_bad_data():

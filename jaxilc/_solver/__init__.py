@@ -312,11 +312,15 @@ def solve_qp_from(qp: QP, solver, warm=None, *, kept=None, bands=None, active=No
     """:func:`solve_qp` that also starts from, and returns, a :class:`WorkingSet` (the
     ``"active_set"`` backend with a ``kept`` set-up: the previous QP's final active set and
     its factor; ``None`` otherwise, and for the other backends)."""
-    cfg = as_solver(solver)
     if warm is None:
         warm = QPSolution.zeros_like(qp)
-    warm = jax.lax.stop_gradient(warm)
     active = jnp.ones((), bool) if active is None else jnp.asarray(active, bool)
+    return _solve_jitted(as_solver(solver), bands, qp, warm, kept, active, start)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))  # a loop of eager calls compiles once
+def _solve_jitted(cfg, bands, qp, warm, kept, active, start):
+    warm = jax.lax.stop_gradient(warm)
     if kept is not None:
         kept = jax.lax.stop_gradient(kept)
     if start is not None:

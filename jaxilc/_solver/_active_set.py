@@ -256,7 +256,7 @@ class _State(NamedTuple):
     idx: jax.Array  # (k,) row in each slot, -1 when free
     side: jax.Array  # (k,) +1 upper / -1 lower bound active
     mu: jax.Array  # (k,) multipliers >= 0 of the signed normals
-    S: jax.Array  # (k, k) NA H NA^T (NA: the signed normalised normals of the slots)
+    s_diag: jax.Array  # (k,) diagonal of S = NA H NA^T (NA: the signed normalised normals of the slots)
     Y: jax.Array | None  # (k, n) NA H, kept only without a shared H (see WorkingSet)
     L: jax.Array  # (k, k) Cholesky factor of S on the used slots (identity elsewhere)
     in_set: jax.Array  # (m_total,) bool: row is active
@@ -301,13 +301,35 @@ def _factor(S, used):
     return _linalg.cholesky(_masked(S, used))
 
 
-@_linalg.one_at_a_time
+@jax.custom_batching.custom_vmap
 def _forward_back(L, used, col):
-    r""":math:`w = L^{-1}c` and :math:`r = L^{-\top}w = S^{-1}c` on the used slots (one call
-    a member under vmap)."""
+    r""":math:`w = L^{-1}c` and :math:`r = L^{-\top}w = S^{-1}c` on the used slots (the
+    leading ones; ``L`` is the identity on the others). One problem: LAPACK's triangular
+    solves. A batch: substitution over the rows up to the most used slots of any member,
+    every member at once (one LAPACK call a member cost 40x more for 448 members)."""
     w = jnp.where(used, jax.scipy.linalg.solve_triangular(L, jnp.where(used, col, 0.0), lower=True), 0.0)
     r = jnp.where(used, jax.scipy.linalg.solve_triangular(L, w, lower=True, trans=1), 0.0)
     return w, r
+
+
+@_forward_back.def_vmap
+def _forward_back_batched(axis_size, in_batched, L, used, col):
+    L, used, col = (a if b else jnp.broadcast_to(a, (axis_size, *a.shape)) for a, b in zip((L, used, col), in_batched))
+    rows = jnp.max(jnp.sum(used, axis=1))
+    diag = jnp.diagonal(L, axis1=1, axis2=2)
+    c = jnp.where(used, col, 0.0)
+
+    def forward(i, w):  # w_i = (c_i - L_i: w) / L_ii, rows read whole (w_j = 0 for j >= i)
+        return w.at[:, i].set((c[:, i] - jnp.einsum("bj,bj->b", L[:, i], w)) / diag[:, i])
+
+    def back(t, r):  # column sweep: r_i /= L_ii, then r_:i -= r_i L_i,:i
+        i = rows - 1 - t
+        ri = r[:, i] / diag[:, i]
+        return r.at[:, i].set(ri) - jnp.where(jnp.arange(L.shape[1]) < i, ri[:, None] * L[:, i], 0.0)
+
+    w = jnp.where(used, jax.lax.fori_loop(0, rows, forward, jnp.zeros_like(c)), 0.0)
+    r = jnp.where(used, jax.lax.fori_loop(0, rows, back, w), 0.0)
+    return (w, r), (True, True)
 
 
 def _rank_one_update(L, v):
@@ -324,7 +346,7 @@ def _rank_one_update(L, v):
     return jnp.tril(L * jnp.sqrt(t / t_prev)[None, :] + after * (w / jnp.sqrt(t * t_prev))[None, :])
 
 
-def _drop_slot(L, S, j, vectors):
+def _drop_slot(L, j, vectors):
     r"""Slot ``j`` leaves: the slots after it move down one (the free one goes last), and
     the factor loses row and column ``j``; the rows below then need
     :math:`L_{33}'L_{33}'^\top = L_{33}L_{33}^\top + l_{32}l_{32}^\top` (:func:`_rank_one_update`).
@@ -337,7 +359,20 @@ def _drop_slot(L, S, j, vectors):
     v = jnp.where(last, 0.0, Ls[:, k - 1])
     Ls = jnp.where(last[None, :] | last[:, None], jnp.where(last[None, :] & last[:, None], 1.0, 0.0), Ls)
     moved = [jnp.where(last.reshape(-1, *(1,) * (a.ndim - 1)), fill, a[perm]) for a, fill in vectors]
-    return _rank_one_update(Ls, v), S[perm][:, perm], moved
+    return _rank_one_update(Ls, v), moved
+
+
+def _drop_where(pred, L, j, vectors):
+    """:func:`_drop_slot` where ``pred`` holds (else everything unchanged), computed only
+    then: under ``vmap``, when some member drops a row (see :func:`_linalg.where_needed`)."""
+    fills = tuple(fill for _, fill in vectors)
+
+    def drop(working, j):
+        L, moved = _drop_slot(working[0], j, list(zip(working[1:], fills)))
+        return (L, *moved)
+
+    L, *moved = _linalg.where_needed(drop)(pred, (L, *(a for a, _ in vectors)), j)
+    return L, moved
 
 
 def _schur_solve(L, used, rhs):
@@ -355,15 +390,16 @@ def slots(n: int, m_total: int, max_active: int | None) -> int:
 
 class WorkingSet(NamedTuple):
     r"""An active set to start from: the row in each slot (``-1`` free; the used slots lead),
-    its side (+1 upper, -1 lower bound), :math:`S = N_\mathcal A H N_\mathcal A^\top` and the
-    Cholesky factor of :math:`S` (identity on the free slots). :func:`solve` returns its
+    its side (+1 upper, -1 lower bound), the diagonal of :math:`S = N_\mathcal A H N_\mathcal A^\top`
+    (its scale, to judge the factor's conditioning) and the Cholesky factor of :math:`S`
+    (identity on the free slots; ``S`` itself is never needed). :func:`solve` returns its
     final one; it starts the next QP with the same ``P`` and rows at no set-up cost.
     ``Y`` :math:`= N_\mathcal A H` ``(k, n)`` when the set-up has no Gram matrix (a per-QP
     ``P``: products with the slots go through ``Y`` instead of two triangular solves)."""
 
     idx: jax.Array
     side: jax.Array
-    S: jax.Array
+    s_diag: jax.Array
     L: jax.Array
     Y: jax.Array | None = None
 
@@ -372,7 +408,7 @@ def empty_working_set(k: int, n: int | None = None, dtype=jnp.float64) -> Workin
     """No row active, ``k`` slots (see :func:`slots`); with ``n``, room for ``Y`` (for a
     set-up without the Gram matrix)."""
     Y = None if n is None else jnp.zeros((k, n), dtype)
-    return WorkingSet(jnp.full(k, -1, jnp.int32), jnp.ones(k, dtype), jnp.zeros((k, k), dtype),
+    return WorkingSet(jnp.full(k, -1, jnp.int32), jnp.ones(k, dtype), jnp.zeros(k, dtype),
                       jnp.eye(k, dtype=dtype), Y)
 
 
@@ -388,7 +424,7 @@ def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
     NA = rows.normals(idx, side, kept.norms)
     Y = _solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0), NA)
     S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
-    return WorkingSet(idx, side, S, _factor(S, used), Y.T if kept.gram is None else None)
+    return WorkingSet(idx, side, jnp.diagonal(S), _factor(S, used), Y.T if kept.gram is None else None)
 
 
 def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
@@ -465,7 +501,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         return rows.rmatvec(z)
 
     # -- hot start: the working set, pruned until its multipliers are >= 0 ---------------
-    idx, side, S, L, Y = start
+    idx, side, s_diag, L, Y = start
     k0 = idx.shape[0]
     idx = jnp.where(active, idx, -1)
     used = idx >= 0
@@ -474,22 +510,20 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
     rhs = normals_times(x0, idx, side) - jnp.where(used & ~bad, bound, 0.0)
 
     def prune(c):  # drop the most negative multiplier, one at a time
-        idx, side, S, L, rhs, bad, Y, _, _ = c
+        idx, side, s_diag, L, rhs, bad, Y, _, _ = c
         used = idx >= 0
         mu = _schur_solve(L, used, rhs)
         score = jnp.where(bad, -jnp.inf, jnp.where(used, mu, jnp.inf))
         j = jnp.argmin(score)
         drop = used[j] & (score[j] < 0)
-        rest = [(idx, -1), (side, 1.0), (rhs, 0.0), (bad, False)] + ([] if Y is None else [(Y, 0.0)])
-        L2, S2, moved = _drop_slot(L, S, j, rest)
-        new = (*moved[:2], S2, L2, *moved[2:4], None if Y is None else moved[4])
-        old = (idx, side, S, L, rhs, bad, Y)
-        return (*jax.tree.map(lambda a, b: jnp.where(drop, a, b), new, old), mu, drop)
+        rest = [(idx, -1), (side, 1.0), (rhs, 0.0), (bad, False), (s_diag, 0.0)] + ([] if Y is None else [(Y, 0.0)])
+        L, moved = _drop_where(drop, L, j, rest)
+        return (*moved[:2], moved[4], L, *moved[2:4], None if Y is None else moved[5], mu, drop)
 
-    idx, side, S, L, _, _, Y, mu, _ = jax.lax.while_loop(
-        lambda c: c[-1], prune, (idx, side, S, L, rhs, bad, Y, jnp.zeros(k0, dtype), True))
+    idx, side, s_diag, L, _, _, Y, mu, _ = jax.lax.while_loop(
+        lambda c: c[-1], prune, (idx, side, s_diag, L, rhs, bad, Y, jnp.zeros(k0, dtype), True))
     used = idx >= 0
-    well = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diagonal(L)) ** 2 > 1e-13 * jnp.max(jnp.diagonal(S), initial=1.0))
+    well = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diagonal(L)) ** 2 > 1e-13 * jnp.max(s_diag, initial=1.0))
     used &= well  # an ill-conditioned warm set: start cold
     L = jnp.where(well, L, jnp.eye(k0, dtype=dtype))
     mu = jnp.where(used, mu, 0.0)
@@ -502,7 +536,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
     in_set = jnp.zeros(m_total, bool).at[jnp.where(used, idx, m_total)].set(True, mode="drop")
     zero_n = jnp.zeros(n, dtype)
     state = _State(
-        x=x, idx=idx, side=side, mu=mu, S=S, Y=Y, L=L, in_set=in_set,
+        x=x, idx=idx, side=side, mu=mu, s_diag=s_diag, Y=Y, L=L, in_set=in_set,
         pend=jnp.int32(-1), pend_side=jnp.asarray(1.0, dtype), mu_p=jnp.asarray(0.0, dtype),
         y_p=zero_n, col_p=jnp.zeros(k0, dtype), d_p=jnp.asarray(1.0, dtype), it=jnp.int32(0),
         code=jnp.int32(jnp.where(kept.ok, jnp.where(inverted, INFEASIBLE, SOLVED), ERROR)),
@@ -555,25 +589,20 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         x = jnp.where(reach, st.x - t * dx, st.x)
         mu = jnp.maximum(st.mu - t * r, 0.0)
         mu_p = mu_p + t
-        # add p into the first free slot (one row and column of S, one row of its factor),
+        # add p into the first free slot (one row of the factor: bordering),
         # or drop the blocking row (the slots after it move down one)
         do_add = add & ~stop
         do_drop = ~add & ~stop
-        col = col_p.at[free].set(d_p)
-        S_add = st.S.at[:, free].set(col).at[free, :].set(col)
-        L_add = st.L.at[free].set(w.at[free].set(jnp.sqrt(jnp.maximum(theta, 0.0))))  # bordering
-        rest = [(st.idx, -1), (st.side, 1.0), (mu, 0.0), (col_p, 0.0)]
-        L_drop, S_drop, moved = _drop_slot(st.L, st.S, j, rest + ([] if st.Y is None else [(st.Y, 0.0)]))
-        idx_drop, side_drop, mu_drop, col_drop = moved[:4]
-        Y = None
-        if st.Y is not None:
-            Y = jnp.where(do_add, st.Y.at[free].set(y_p), jnp.where(do_drop, moved[4], st.Y))
-        S = jnp.where(do_add, S_add, jnp.where(do_drop, S_drop, st.S))
-        L = jnp.where(do_add, L_add, jnp.where(do_drop, L_drop, st.L))
-        idx = jnp.where(do_add, st.idx.at[free].set(pend), jnp.where(do_drop, idx_drop, st.idx))
-        side = jnp.where(do_add, st.side.at[free].set(pend_side), jnp.where(do_drop, side_drop, st.side))
-        mu = jnp.where(do_add, mu.at[free].set(mu_p), jnp.where(do_drop, mu_drop, mu))
-        col_p = jnp.where(do_drop, col_drop, col_p)
+        added = (st.L.at[free].set(w.at[free].set(jnp.sqrt(jnp.maximum(theta, 0.0)))),  # bordering
+                 st.s_diag.at[free].set(d_p), st.idx.at[free].set(pend),
+                 st.side.at[free].set(pend_side), mu.at[free].set(mu_p), col_p,
+                 None if st.Y is None else st.Y.at[free].set(y_p))
+        kept_set = (st.L, st.s_diag, st.idx, st.side, mu, col_p, st.Y)
+        L, s_diag, idx, side, mu, col_p, Y = jax.tree.map(lambda a, b: jnp.where(do_add, a, b), added, kept_set)
+        rest = [(idx, -1), (side, 1.0), (mu, 0.0), (col_p, 0.0), (s_diag, 0.0)] + ([] if Y is None else [(Y, 0.0)])
+        L, moved = _drop_where(do_drop, L, j, rest)
+        idx, side, mu, col_p, s_diag = moved[:5]
+        Y = None if Y is None else moved[5]
         gone = jnp.where(do_drop, st.idx[j], m_total)
         in_set = st.in_set.at[jnp.where(do_add, pend, m_total)].set(True, mode="drop")
         in_set = in_set.at[gone].set(False, mode="drop")
@@ -583,7 +612,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         done = (optimal | infeasible | (it >= max_iter)) & ~overflow
         done |= ~jnp.all(jnp.isfinite(x))
         code = jnp.where(jnp.all(jnp.isfinite(x)), code, ERROR)
-        return _State(x, idx, side, mu, S, Y, L, in_set,
+        return _State(x, idx, side, mu, s_diag, Y, L, in_set,
                       jnp.where(do_add | optimal, -1, pend).astype(jnp.int32), pend_side, mu_p,
                       y_p, col_p, d_p, it, code.astype(jnp.int32), done, overflow)
 
@@ -607,7 +636,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
             jnp.where(used, st.side * mu / norms[jnp.maximum(st.idx, 0)], 0.0), mode="drop")
         finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(z))
         code = jnp.where(finite & st.done, st.code, ERROR)
-        return x, z, code, st.it, WorkingSet(st.idx, st.side, st.S, L, st.Y)
+        return x, z, code, st.it, WorkingSet(st.idx, st.side, st.s_diag, L, st.Y)
 
     state = jax.lax.while_loop(running, body, state)
     x, z, code, iters, ws = finish(state)
