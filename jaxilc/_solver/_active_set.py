@@ -237,7 +237,7 @@ class _Rows(NamedTuple):
     def gather(self, idx):
         """Rows ``idx`` (``(k,)`` ints into ``[A; C; I]``) as a ``(k, n)`` array, built from
         their atoms: the full ``C`` (banded rows included) is never read."""
-        n_eq, m, n = self.sizes
+        n_eq, _, n = self.sizes
         cols, coefs = self.atoms(idx)
         unit = cols < n
         rows = jnp.zeros((idx.shape[0], n), self.C.dtype).at[
