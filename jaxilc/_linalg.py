@@ -44,7 +44,7 @@ def where_needed(f):
     """``g(pred, state, *extra)`` = ``f(state, *extra)`` where ``pred`` holds, else ``state``
     (``f`` returns ``state``'s structure), and ``f`` runs only where it is needed: a
     ``lax.cond`` for one problem; under ``vmap`` (nested too) one ``cond`` on whether *any*
-    member needs it, whose members that do not take the old values. (``vmap`` of a
+    member needs it, the members that do not need it keeping their values. (``vmap`` of a
     ``cond`` with a batched predicate runs both branches for every member.)"""
 
     def plain(pred, state, extra):
