@@ -344,8 +344,8 @@ def main():
           f"{np.max(np.abs(curves[0] - curves[1]) / curves[1]):.1e}")
     realizations, cs, iters = (8, [0.5], 10) if args.quick else (64, [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.9], 50)
     t0 = time.perf_counter()
-    res = jaxilc.study(prob, nl2, lm, u0, iterations=iters, realizations=realizations, c=cs,
-                       solver=FAST, **models["LM"][1])
+    res = jaxilc.study(policy, nl2, u0, iterations=iters, realizations=realizations,
+                       over=(lambda p: p.step_size.c, np.asarray(cs)))
     t_study = time.perf_counter() - t0
     print(f"  study {realizations} realizations x {len(cs)} c x {iters} iterations (compile included): "
           f"{t_study:.1f} s; statuses {sorted(set(np.asarray(res.result.status).ravel().tolist()))}")

@@ -9,6 +9,7 @@ jax.config.update("jax_enable_x64", True)
 
 from jaxilc._policy import SQPILC as SQPILC  # noqa: E402
 from jaxilc._policy import ILCState as ILCState  # noqa: E402
+from jaxilc._policy import Policy as Policy  # noqa: E402
 from jaxilc._policy import StepInfo as StepInfo  # noqa: E402
 from jaxilc._policy import model_jacobian as model_jacobian  # noqa: E402
 from jaxilc._problem import TrackingProblem as TrackingProblem  # noqa: E402
@@ -20,6 +21,7 @@ from jaxilc._qp import ruiz_equilibrate as ruiz_equilibrate  # noqa: E402
 from jaxilc._qp import unscale_solution as unscale_solution  # noqa: E402
 from jaxilc._run import ILCResult as ILCResult  # noqa: E402
 from jaxilc._run import run as run  # noqa: E402
+from jaxilc._schedules import constant as constant  # noqa: E402
 from jaxilc._schedules import power_decay as power_decay  # noqa: E402
 from jaxilc._solver import QPSolver as QPSolver  # noqa: E402
 from jaxilc._solver import Status as Status  # noqa: E402
@@ -28,5 +30,6 @@ from jaxilc._study import NOISE_STD as NOISE_STD  # noqa: E402
 from jaxilc._study import RMSSummary as RMSSummary  # noqa: E402
 from jaxilc._study import StudyResult as StudyResult  # noqa: E402
 from jaxilc._study import study as study  # noqa: E402
+from jaxilc._study import summarize as summarize  # noqa: E402
 
 __version__ = "0.1.0"

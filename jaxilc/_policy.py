@@ -23,8 +23,10 @@ input, so a transient failure costs one experiment and never a bad step.
 
 from __future__ import annotations
 
+import abc
 from typing import Callable, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -42,7 +44,7 @@ from jaxilc._qp import (
     step_from_full,
     unscale_solution,
 )
-from jaxilc._schedules import as_schedule, power_decay
+from jaxilc._schedules import Schedule, as_schedule, power_decay
 from jaxilc._solver import (
     Bands,
     QPSolver,
@@ -110,7 +112,69 @@ def psd_clip(M: jax.Array) -> jax.Array:
     return (V * jnp.maximum(w, 0.0)[None, :]) @ V.T
 
 
-class SQPILC:
+class Policy(eqx.Module):
+    r"""What every ILC policy offers :func:`jaxilc.run` and :func:`jaxilc.study`.
+
+    A policy is an ``equinox.Module``: a pytree whose numeric parameters (step-size
+    schedule, weights, learning gains, tolerances) are leaves and whose structure (model,
+    solver, formulation) is static, so ``jax.vmap`` over a parameter or ``jax.grad`` with
+    respect to it reaches it through the policy itself, and a policy with new numbers but
+    the same structure reuses every compilation. It holds configuration only; its state
+    is a pytree of its own, passed explicitly:
+
+    - ``init(u0, y0) -> state``: the state before the first step (``y0`` measured at ``u0``);
+    - ``update(state, y, active=True) -> (state, StepInfo)``: pure; the update from the
+      measurement ``y`` of ``input(state)``. Where ``active`` is False (a converged member of
+      a batch) the policy may skip its work: :func:`jaxilc.run` discards that result;
+    - ``input(state)``: the input of the next experiment;
+    - ``step(state, y)``: ``update``, jitted, for one experiment at a time on a machine.
+
+    ``problem`` is the :class:`TrackingProblem` (target, weights, limits); ``run`` freezes a
+    run once a step solved with ``step_norm < tol``.
+    """
+
+    problem: TrackingProblem
+    tol: jax.Array
+
+    @abc.abstractmethod
+    def init(self, u0, y0):
+        """State before the first step."""
+
+    @abc.abstractmethod
+    def update(self, state, y, active=True) -> tuple:
+        """``(state, StepInfo)`` after the measurement ``y`` of ``input(state)``."""
+
+    def input(self, state) -> jax.Array:
+        """The input to apply in the next experiment."""
+        return state.u
+
+    def check_input(self, u, name: str = "u0") -> jax.Array:
+        """``u`` as float64 after checking its shape against the problem."""
+        u = as_array(u, name, ndim=2)
+        N = self.problem.n_samples
+        if u.shape[0] != N:
+            raise ValueError(f"{name} has {u.shape[0]} samples but target has {N}")
+        m_u = self.problem.n_inputs
+        if m_u is not None and u.shape[1] != m_u:
+            raise ValueError(f"{name} has {u.shape[1]} axes but Ra/limits are given for {m_u}")
+        return u
+
+    def step(self, state, y):
+        """One update from measurement ``y`` of ``input(state)`` (jitted)."""
+        return _update_jit(self, state, self._check_measurement(y, state))
+
+    def _check_measurement(self, y, state) -> jax.Array:
+        y = jnp.asarray(y, jnp.float64)
+        check_shape(y.shape, self.problem.target.shape, "y", "the target")
+        return y
+
+
+@eqx.filter_jit
+def _update_jit(policy, state, y):
+    return policy.update(state, y)
+
+
+class SQPILC(Policy):
     r"""SQP-based ILC policy. Holds configuration only; the state is an :class:`ILCState`.
 
     Args:
@@ -145,7 +209,19 @@ class SQPILC:
         for _ in range(10):
             state, info = policy.step(state, y)
             y = experiment(policy.input(state))
+
+    ``step_size.c`` and ``step_size.eta0`` (a :func:`power_decay`), ``tol`` and the
+    problem's weights are leaves: ``jaxilc.study(..., over=(lambda p: p.step_size.c, cs))``
+    sweeps one in the same vmap as the noise realizations.
     """
+
+    model: Plant
+    step_size: Schedule
+    jacobian: object
+    hessian: str = eqx.field(static=True)
+    formulation: str = eqx.field(static=True)
+    solver: QPSolver = eqx.field(static=True)
+    constant_jacobian: bool = eqx.field(static=True)
 
     def __init__(
         self,
@@ -207,21 +283,13 @@ class SQPILC:
         self.tol = tol
         self.jacobian = jacobian
         self.constant_jacobian = constant_jacobian
-        # the kept QP data goes in but not out: returning it would copy it every step
-        self._step_jit = jax.jit(self._step_without_kept)
 
     # -- checks ----------------------------------------------------------------------------
     def check_input(self, u, name: str = "u0") -> jax.Array:
         """``u`` as float64 after checking its shape against the problem and the model."""
-        u = as_array(u, name, ndim=2)
-        N, m = self.problem.n_samples, self.problem.n_outputs
-        if u.shape[0] != N:
-            raise ValueError(f"{name} has {u.shape[0]} samples but target has {N}")
-        m_u = self.problem.n_inputs
-        if m_u is not None and u.shape[1] != m_u:
-            raise ValueError(f"{name} has {u.shape[1]} axes but Ra/limits are given for {m_u}")
+        u = super().check_input(u, name)
         out = jax.eval_shape(self.model, u)
-        check_shape(out.shape, (N, m), "model output", "the target")
+        check_shape(out.shape, self.problem.target.shape, "model output", "the target")
         return u
 
     def _n_rows(self, m_u: int) -> int:
@@ -235,9 +303,6 @@ class SQPILC:
         u0 = self.check_input(u0)
         y0 = as_array(y0, "y0", ndim=2)
         check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
-        return self._init(u0, y0)
-
-    def _init(self, u0: jax.Array, y0: jax.Array) -> ILCState:
         kept = self._keep(u0) if self.constant_jacobian else None
         n_rows = self._n_rows(u0.shape[1])
         working_set = None
@@ -274,21 +339,10 @@ class SQPILC:
         """The condensed QP's leading rows: the v/a/j difference operators."""
         return Bands(tuple(order for order, _ in self.problem.limits()), m_u, self.problem.dt)
 
-    def input(self, state: ILCState) -> jax.Array:
-        """The input to apply in the next experiment."""
-        return state.u
-
     def step(self, state: ILCState, y) -> tuple[ILCState, StepInfo]:
         """One SQP-ILC update from measurement ``y`` of ``input(state)`` (jitted)."""
-        y = jnp.asarray(y, jnp.float64)
-        check_shape(y.shape, state.p.shape, "y", "the target")
-        new, info = self._step_jit(state, y)
+        new, info = _update_without_kept(self, state, self._check_measurement(y, state))
         return new._replace(kept=state.kept), info
-
-    def _step_without_kept(self, state, y):
-        # the kept QP data goes in but not out: returning it would copy it every step
-        new, info = self._step(state, y)
-        return new._replace(kept=None), info
 
     def _hessian_u(self, u: jax.Array, lam: jax.Array) -> jax.Array:
         R, _ = self.problem.cost_hessian(u.shape[1])
@@ -359,7 +413,8 @@ class SQPILC:
             step = step_from_full(self.problem, sol, u.size)
         return step, status, iters, working_set
 
-    def _step(self, state: ILCState, y: jax.Array, active=None) -> tuple[ILCState, StepInfo]:
+    def update(self, state: ILCState, y: jax.Array, active=True) -> tuple[ILCState, StepInfo]:
+        """One SQP-ILC update (pure); a failed step leaves the state as it was."""
         measured = jnp.all(jnp.isfinite(y))
         y = jnp.where(measured, y, state.p)
         step, status, iters, working_set = self._solve_subproblem(state, y, active=active)
@@ -379,3 +434,10 @@ class SQPILC:
         )
         norm = jnp.sqrt(jnp.sum(du**2) + jnp.sum(dp**2))
         return state, StepInfo(du, dp, norm, eta, status, iters)
+
+
+@eqx.filter_jit
+def _update_without_kept(policy: SQPILC, state: ILCState, y):
+    # the kept QP data goes in but not out: returning it would copy it every step
+    new, info = policy.update(state, y)
+    return new._replace(kept=None), info

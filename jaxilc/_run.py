@@ -10,12 +10,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxilc._checks import as_array, check_nonnegative, is_concrete
-from jaxilc._policy import SQPILC, Plant, StepInfo
+from jaxilc._policy import Plant, Policy, StepInfo
 from jaxilc._solver import Status
 
 
@@ -39,7 +40,7 @@ class ILCResult(NamedTuple):
 
 
 def run(
-    policy: SQPILC,
+    policy: Policy,
     plant: Plant,
     u0,
     iterations: int,
@@ -47,18 +48,29 @@ def run(
     key: jax.Array | None = None,
     noise_std=0.0,
 ) -> ILCResult:
-    """Run ``iterations`` SQP-ILC iterations of ``policy`` against ``plant``.
+    """Run ``iterations`` steps of ``policy`` against ``plant`` (compiled once per structure
+    and shapes: a policy or problem with new numbers reuses the compilation).
 
     Args:
-        policy: the :class:`SQPILC` policy (its model supplies derivatives).
+        policy: a :class:`Policy` (e.g. :class:`SQPILC`).
         plant: the "real" system, a pure JAX function ``u (N, m_u) -> y (N, m)``.
         u0: initial input ``(N, m_u)``.
         iterations: number of policy steps ``K`` (a Python int; shapes depend on it).
         key: PRNG key for the measurement noise; required when ``noise_std`` may be > 0.
         noise_std: standard deviation of the additive white measurement noise.
     """
-    if not isinstance(policy, SQPILC):
-        raise ValueError(f"policy must be an SQPILC, got {type(policy).__name__}")
+    u0, noise_std, noisy = check_run(policy, plant, u0, iterations, noise_std)
+    if key is None:
+        if noisy:
+            raise ValueError("key is required when noise_std is not zero")
+        key = jax.random.key(0)
+    return _run_jit(policy, plant, u0, iterations, key, noise_std, noisy)
+
+
+def check_run(policy, plant, u0, iterations, noise_std):
+    """The checks of :func:`run`'s arguments; ``(u0, noise_std, noisy)``."""
+    if not isinstance(policy, Policy):
+        raise ValueError(f"policy must be a jaxilc Policy (e.g. SQPILC), got {type(policy).__name__}")
     if not callable(plant):
         raise ValueError("plant must be a function u (N, m_u) -> y (N, m)")
     if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
@@ -72,10 +84,11 @@ def run(
     noisy = not (is_concrete(noise_std) and np.all(np.asarray(noise_std) == 0.0))
     noise_std = as_array(noise_std, "noise_std", ndim=0)
     check_nonnegative(noise_std, "noise_std")
-    if key is None:
-        if noisy:
-            raise ValueError("key is required when noise_std is not zero")
-        key = jax.random.key(0)
+    return u0, noise_std, noisy
+
+
+def run_loop(policy: Policy, plant: Plant, u0, iterations: int, key, noise_std, noisy: bool) -> ILCResult:
+    """:func:`run` without its checks (traceable; ``noisy`` is static)."""
     keys = jax.random.split(key, iterations + 1)
     problem = policy.problem
 
@@ -86,27 +99,29 @@ def run(
 
     def iteration(carry, k):
         state, y, done = carry
-
-        # no lax.cond on `done`: under vmap it would broadcast every operand (the kept
-        # QP data, the model's weights) to each member; `active` skips the QP instead
-        new, info = policy._step(state._replace(kept=kept), y, active=~done)
+        # no lax.cond on `done`: under vmap it would broadcast every operand (the model's
+        # weights, a kept QP set-up) to each member; `active` lets the policy skip its work
+        new, info = policy.update(state, y, active=~done)
         frozen = StepInfo(jnp.zeros_like(info.du), jnp.zeros_like(info.dp), 0.0 * info.step_norm,
                           0.0 * info.eta, jnp.int32(Status.CONVERGED), jnp.zeros((), jnp.int32))
-        pick = lambda a, b: jnp.where(done, a, b)  # noqa: E731
-        state = jax.tree.map(pick, state, new._replace(kept=None))
+        # what the update passed through (data fixed for the run) stays as it is: a `where`
+        # would, under vmap, copy it for every member
+        pick = lambda a, b: a if a is b else jnp.where(done, a, b)  # noqa: E731
+        state = jax.tree.map(pick, state, new)
         info = jax.tree.map(pick, frozen, info)
         done = done | ((info.status == Status.SOLVED) & (info.step_norm < policy.tol))
-        y_next, rms = experiment(state.u, k)
-        outputs = (state.u, y_next, state.p, rms, info.step_norm, info.eta, info.status, info.qp_iterations)
+        y_next, rms = experiment(policy.input(state), k)
+        outputs = (policy.input(state), y_next, state.p, rms, info.step_norm, info.eta, info.status,
+                   info.qp_iterations)
         return (state, y_next, done), outputs
 
     y0, rms0 = experiment(u0, keys[0])
-    state0 = policy._init(u0, y0)  # arguments checked above; a failed y0 is a status
-    # the kept QP data is the same for every iteration: outside the carry it is neither
-    # copied each step nor, under vmap, broadcast to every member of a batch
-    kept, state0 = state0.kept, state0._replace(kept=None)
+    state0 = policy.init(u0, y0)  # a failed y0 is a status of the first step
     _, (u, y, p, rms, norm, eta, status, iters) = jax.lax.scan(
         iteration, (state0, y0, jnp.zeros((), bool)), keys[1:]
     )
     cat = lambda first, rest: jnp.concatenate([first[None], rest])  # noqa: E731
     return ILCResult(cat(u0, u), cat(y0, y), cat(y0, p), cat(rms0, rms), norm, eta, status, iters)
+
+
+_run_jit = eqx.filter_jit(run_loop)

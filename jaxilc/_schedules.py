@@ -1,9 +1,17 @@
-r"""Step-size schedules: plain callables ``k -> η_k`` (optax-style), ``k = 1, 2, …``."""
+r"""Step-size schedules: callables ``k -> η_k`` (optax-style), ``k = 1, 2, …``.
+
+:func:`power_decay` and :func:`constant` return ``equinox.Module`` pytrees whose parameters
+are leaves, so a policy holding one can be vmapped over ``c`` or differentiated with respect
+to ``η0`` whole. Any plain function ``k -> η`` (an optax schedule) works too; it is static
+under :func:`jaxilc.run`'s jit.
+"""
 
 from __future__ import annotations
 
 from typing import Callable
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from jaxilc._checks import as_array, check_nonnegative, check_positive
@@ -11,7 +19,26 @@ from jaxilc._checks import as_array, check_nonnegative, check_positive
 Schedule = Callable[[jnp.ndarray], jnp.ndarray]
 
 
-def power_decay(eta0=1.0, c=0.5) -> Schedule:
+class PowerDecay(eqx.Module):
+    r""":math:`\eta_k = \eta_0\, k^{-c}`; made by :func:`power_decay`."""
+
+    eta0: jax.Array
+    c: jax.Array
+
+    def __call__(self, k):
+        return self.eta0 * jnp.asarray(k, self.eta0.dtype) ** (-self.c)
+
+
+class Constant(eqx.Module):
+    r""":math:`\eta_k = \eta`; made by :func:`constant`."""
+
+    eta: jax.Array
+
+    def __call__(self, k):
+        return self.eta * jnp.ones_like(jnp.asarray(k, self.eta.dtype))
+
+
+def power_decay(eta0=1.0, c=0.5) -> PowerDecay:
     r"""The paper's diminishing step size :math:`\eta_k = \eta_0\, k^{-c}`, ``k = 1, 2, …``.
 
     ``eta0`` and ``c`` may be traced (``jax.vmap`` over ``c``, ``jax.grad`` w.r.t. both);
@@ -24,17 +51,16 @@ def power_decay(eta0=1.0, c=0.5) -> Schedule:
     c = as_array(c, "c", ndim=0)
     check_positive(eta0, "eta0")
     check_nonnegative(c, "c")
+    return PowerDecay(eta0, c)
 
-    def schedule(k):
-        return eta0 * jnp.asarray(k, eta0.dtype) ** (-c)
 
-    return schedule
+def constant(eta) -> Constant:
+    """A constant step size ``eta > 0``."""
+    eta = as_array(eta, "step_size", ndim=0)
+    check_positive(eta, "step_size")
+    return Constant(eta)
 
 
 def as_schedule(step_size) -> Schedule:
     """A schedule from a callable (returned as is) or a constant positive float."""
-    if callable(step_size):
-        return step_size
-    eta = as_array(step_size, "step_size", ndim=0)
-    check_positive(eta, "step_size")
-    return lambda k: eta
+    return step_size if callable(step_size) else constant(step_size)

@@ -1,25 +1,22 @@
-r"""Batched Monte Carlo studies: many noise realizations × step-size exponents in one call.
+r"""Batched Monte Carlo studies: many noise realizations × values of any policy parameter.
 
-A study runs :func:`jaxilc.run` for every pair (realization ``r``, exponent ``c``) with the
-step size :math:`\eta_k = \eta_0 k^{-c}` as one ``jax.vmap`` over keys and one over ``c``
-of a single jitted run. Every ``c`` sees the same noise realizations (common random
-numbers), so differences between ``c`` values are not noise between draws.
+A study runs :func:`jaxilc.run` for every pair (swept value, realization ``r``) as one
+``jax.vmap`` over keys and one over the values, of a single jitted run. Every value sees
+the same noise realizations (common random numbers), so differences between values are not
+noise between draws.
 """
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from jaxilc._checks import as_array, check_nonnegative, check_positive
-from jaxilc._policy import SQPILC, Plant
-from jaxilc._problem import TrackingProblem
-from jaxilc._run import ILCResult, run
-from jaxilc._schedules import power_decay
+from jaxilc._checks import as_array
+from jaxilc._policy import Plant, Policy
+from jaxilc._run import ILCResult, check_run, run_loop
 
 NOISE_STD = 1e-6
 """Default measurement noise, m: white, per sample and axis. A precision stage's linear
@@ -28,7 +25,7 @@ air, amplifier noise, servo jitter) is of the order of a micrometre."""
 
 
 class RMSSummary(NamedTuple):
-    """Statistics of the noise-free rms error over the realizations, each ``(C, K+1)``, m."""
+    """Statistics of the noise-free rms error over the realizations, each ``(P, K+1)``, m."""
 
     mean: np.ndarray
     std: np.ndarray
@@ -38,73 +35,102 @@ class RMSSummary(NamedTuple):
 
 
 class StudyResult(NamedTuple):
-    """``result`` fields have leading axes ``(C, R)``: exponent, realization."""
+    """``result`` fields have leading axes ``(P, R)``: swept value, realization. ``values``:
+    the swept values (leading axis ``P``) as passed in ``over``; ``None`` without a sweep
+    (``P = 1``)."""
 
-    c: np.ndarray
+    values: object
     result: ILCResult
     summary: RMSSummary
 
 
 def summarize(rms) -> RMSSummary:
-    """:class:`RMSSummary` of ``rms`` ``(C, R, K+1)`` over its realization axis."""
+    """:class:`RMSSummary` of ``rms`` ``(P, R, K+1)`` over its realization axis."""
     rms = np.asarray(rms)
     q05, median, q95 = np.quantile(rms, [0.05, 0.5, 0.95], axis=1)
     return RMSSummary(rms.mean(axis=1), rms.std(axis=1), median, q05, q95)
 
 
 def study(
-    problem: TrackingProblem,
-    truth: Plant,
-    model: Plant,
+    policy: Policy,
+    plant: Plant,
     u0,
     *,
     iterations: int,
     realizations: int = 8,
-    c=0.5,
-    eta0: float = 1.0,
-    noise_std: float = NOISE_STD,
+    over=None,
+    noise_std=NOISE_STD,
     seed: int = 0,
-    **policy_options,
 ) -> StudyResult:
-    """SQP-ILC on ``truth`` with ``model``'s derivatives, for ``realizations`` noise draws
-    (from ``seed``) and each exponent in ``c`` (a scalar or a 1-D array), ``iterations``
-    steps each. ``policy_options`` go to :class:`SQPILC` (``hessian``, ``solver``, ``tol``,
-    ``formulation``, ``jacobian``). Returns the stacked :class:`ILCResult` and its summary.
+    r""":func:`jaxilc.run` of ``policy`` on ``plant`` for ``realizations`` noise draws (from
+    ``seed``) and, with ``over = (where, values)``, for every value of a policy parameter:
+    ``where(policy)`` picks the leaf (or a tuple of leaves) to sweep, ``values`` holds one
+    value per member along its leading axis (a tuple of arrays for a tuple of leaves).
+    Every swept value sees the same noise realizations (common random numbers).
+
+    Example, the paper's sweep over the step-size exponent :math:`c` of
+    :math:`\eta_k = \eta_0 k^{-c}`::
+
+        policy = SQPILC(problem, model, step_size=power_decay(1.0, 0.5))
+        res = study(policy, plant, u0, iterations=20, over=(lambda p: p.step_size.c, cs))
+
+    The study is one jitted, doubly vmapped run: a new policy, problem or set of values of
+    the same shapes and structure reuses its compilation.
     """
     if isinstance(realizations, bool) or not isinstance(realizations, int) or realizations < 1:
         raise ValueError(f"realizations must be a positive int, got {realizations!r}")
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-        raise ValueError(f"iterations must be a positive int, got {iterations!r}")
-    if "step_size" in policy_options:
-        raise ValueError("a study sets the step size from eta0 and c; do not pass step_size")
-    cs = as_array(c, "c", ndim=(0, 1)).reshape(-1)
-    if cs.size == 0:
-        raise ValueError("c must hold at least one exponent")
-    check_nonnegative(cs, "c")
-    check_positive(as_array(eta0, "eta0", ndim=0), "eta0")
-    check_nonnegative(as_array(noise_std, "noise_std", ndim=0), "noise_std")
-    # one construction outside the vmap checks problem, model and options with clear errors
-    SQPILC(problem, model, step_size=power_decay(eta0, float(cs[0])), **policy_options)
-    u0 = as_array(u0, "u0", ndim=2)
-    options = tuple(sorted(policy_options.items()))
-    try:
-        batched = _batched(problem, truth, model, iterations, options)
-    except TypeError:  # an unhashable option: compile for this call alone
-        batched = _batched.__wrapped__(problem, truth, model, iterations, options)
+    u0, noise_std, noisy = check_run(policy, plant, u0, iterations, noise_std)
+    mask, values = None, None
+    if over is not None:
+        policy, mask, values = _sweep(policy, over)
     keys = jax.random.split(jax.random.key(seed), realizations)
-    result = batched(u0, keys, jnp.asarray(cs), jnp.asarray(eta0, jnp.float64), jnp.asarray(noise_std, jnp.float64))
+    result = _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy)
     result = jax.tree_util.tree_map(np.asarray, result)
-    return StudyResult(np.asarray(cs), result, summarize(result.rms))
+    return StudyResult(values, result, summarize(result.rms))
 
 
-@functools.lru_cache(maxsize=16)
-def _batched(problem, truth, model, iterations, options):
-    """One jitted, doubly vmapped run per (problem, plants, K, options): studies that differ
-    only in ``u0``, seed, ``c``, ``eta0`` or noise reuse its compilation."""
+def _sweep(policy: Policy, over):
+    """``(policy with the values in place, a bool pytree marking them, values)``."""
+    if not (isinstance(over, tuple) and len(over) == 2 and callable(over[0])):
+        raise ValueError("over must be a pair (where, values): where(policy) picks the swept leaves")
+    where, values = over
+    try:
+        picked = where(policy)
+    except Exception as err:
+        raise ValueError(f"over: where(policy) failed: {err}") from err
+    several = isinstance(picked, tuple)
+    picked = picked if several else (picked,)
+    values = tuple(values) if several else (values,)
+    if len(values) != len(picked):
+        raise ValueError(f"over: where picks {len(picked)} leaves but {len(values)} arrays of values are given")
+    arrays = []
+    for i, (leaf, v) in enumerate(zip(picked, values)):
+        if not eqx.is_array(leaf):
+            raise ValueError(f"over: where(policy) must pick numeric leaves, got {type(leaf).__name__} (leaf {i})")
+        v = as_array(v, "over values")
+        if v.ndim != leaf.ndim + 1 or v.shape[1:] != leaf.shape:
+            raise ValueError(f"over: values for a leaf of shape {leaf.shape} need shape (P, *{leaf.shape}), "
+                             f"got {v.shape}")
+        arrays.append(v)
+    sizes = {v.shape[0] for v in arrays}
+    if len(sizes) != 1 or 0 in sizes:
+        raise ValueError(f"over: every array of values needs the same positive leading size, got {sorted(sizes)}")
+    replace = tuple(arrays) if several else arrays[0]
+    marked = tuple(True for _ in arrays) if several else True
+    swept = eqx.tree_at(where, policy, replace)
+    mask = eqx.tree_at(where, jax.tree.map(lambda _: False, policy), marked)
+    return swept, mask, (tuple(np.asarray(v) for v in arrays) if several else np.asarray(arrays[0]))
 
-    def one(u0, key, exponent, eta0, noise_std):
-        policy = SQPILC(problem, model, step_size=power_decay(eta0, exponent), **dict(options))
-        return run(policy, truth, u0, iterations, key=key, noise_std=noise_std)
 
-    over_keys = jax.vmap(one, in_axes=(None, 0, None, None, None))
-    return jax.jit(jax.vmap(over_keys, in_axes=(None, None, 0, None, None)))
+@eqx.filter_jit
+def _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy):
+    def over_keys(policy):
+        def one(key):
+            return run_loop(policy, plant, u0, iterations, key, noise_std, noisy)
+
+        return jax.vmap(one)(keys)
+
+    if mask is None:
+        return jax.tree.map(lambda x: x[None], over_keys(policy))
+    axes = jax.tree.map(lambda m: 0 if m else None, mask)
+    return eqx.filter_vmap(over_keys, in_axes=(axes,))(policy)

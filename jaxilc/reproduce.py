@@ -147,6 +147,16 @@ def _findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid:
     return findings
 
 
+def _row(res, i: int):
+    """The study ``res`` restricted to its ``i``-th swept value."""
+    import jax
+
+    import jaxilc
+
+    result = jax.tree.map(lambda a: a[i:i + 1], res.result)
+    return jaxilc.StudyResult(res.values[i:i + 1], result, jaxilc.summarize(result.rms))
+
+
 def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: bool = True) -> dict:
     """Run the study with ``settings``, write the figures and ``results.json`` to ``out``;
     returns the results."""
@@ -175,18 +185,23 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     k_after = min(AFTER, K)
     k_first, k_last = min(10, K), K
 
-    jobs = [("init_xi", name, "constant_velocity", (settings.c,)) for name in models]
-    jobs += [("inits", name, kind, (settings.c,)) for name in models for kind in ("time_optimal", "refined")]
-    jobs += [("c_grid", "LM", "time_optimal", tuple(sorted(set(settings.c_grid) | set(COMPARE_C))))]
+    # every LM study sweeps the whole grid of exponents, so that all four share one
+    # compilation (LM's QPs cost little); the comparison studies keep the row of c
+    grid_c = tuple(sorted({settings.c, *settings.c_grid, *COMPARE_C}))
+    jobs = [("init_xi", name, "constant_velocity") for name in models]
+    jobs += [("inits", name, kind) for name in models for kind in ("time_optimal", "refined")]
+    jobs += [("c_grid", "LM", "time_optimal")]
     runs, timings = {}, {}
-    for group, name, kind, cs in tqdm.tqdm(jobs, desc="studies", unit="study", disable=not progress):
+    for group, name, kind in tqdm.tqdm(jobs, desc="studies", unit="study", disable=not progress):
         t0 = time.perf_counter()
-        runs[group, name, kind] = jaxilc.study(
-            problem, truth, models[name], inits[kind], iterations=K, realizations=R, c=np.asarray(cs),
-            eta0=settings.eta0, noise_std=settings.noise_std, seed=settings.seed, jacobian=jacobians[name],
-            constant_jacobian=name == "LM")
+        cs = grid_c if name == "LM" else (settings.c,)
+        policy = jaxilc.SQPILC(problem, models[name], step_size=jaxilc.power_decay(settings.eta0, settings.c),
+                               jacobian=jacobians[name], constant_jacobian=name == "LM")
+        res = jaxilc.study(policy, truth, inits[kind], iterations=K, realizations=R, noise_std=settings.noise_std,
+                           seed=settings.seed, over=(lambda p: p.step_size.c, np.asarray(cs)))
+        runs[group, name, kind] = res if group == "c_grid" else _row(res, cs.index(settings.c))
         timings[f"{group}/{name}/{kind}"] = round(time.perf_counter() - t0, 2)
-        say(f"  {group:8s} {name:4s} {kind:18s} c={list(cs)}: final median rms "
+        say(f"  {group:8s} {name:4s} {kind:18s} c={runs[group, name, kind].values.tolist()}: final median rms "
             f"{runs[group, name, kind].summary.median[:, -1].min() * 1e6:.2f} um ({timings[f'{group}/{name}/{kind}']:.0f} s)")
 
     truth_jit = jax.jit(truth)
@@ -222,12 +237,12 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     grid = runs["c_grid", "LM", "time_optimal"]
     rms = grid.result.rms  # (C, R, K+1)
     normalised = {f"c = {c:.1f}": np.median(rms[i] / rms[i, :, :1], axis=0)
-                  for i, c in enumerate(grid.c) if any(np.isclose(c, COMPARE_C))}
+                  for i, c in enumerate(grid.values) if any(np.isclose(c, COMPARE_C))}
     plots.normalised_vs_iteration(out / FIGURES[5], normalised, title="LM, time-optimal initialisation")
     studies["normalised_vs_iteration"] = {label: np.round(v, 8).tolist() for label, v in normalised.items()}
 
-    in_grid = np.array([any(np.isclose(c, settings.c_grid)) for c in grid.c])
-    c_vals = grid.c[in_grid]
+    in_grid = np.array([any(np.isclose(c, settings.c_grid)) for c in grid.values])
+    c_vals = grid.values[in_grid]
     at = {f"after {k} iterations": {"median": grid.summary.median[in_grid, k], "lo": grid.summary.q05[in_grid, k],
                                     "hi": grid.summary.q95[in_grid, k]} for k in sorted({k_first, k_last})}
     plots.rms_vs_c(out / FIGURES[6], c_vals, at, title="LM, time-optimal initialisation")
