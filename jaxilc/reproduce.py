@@ -147,6 +147,16 @@ def _findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid:
     return findings
 
 
+def machine(truth: str):
+    """The plant that plays the machine: ``"nl2"`` (the trained NL2) or ``"stage"`` (the
+    physics simulator)."""
+    import jaxilc.stage as stage
+
+    if truth not in TRUTHS:
+        raise ValueError(f"truth must be one of {TRUTHS}, got {truth!r}")
+    return stage.load_model("nl2") if truth == "nl2" else stage.simulator()
+
+
 def _row(res, i: int):
     """The study ``res`` restricted to its ``i``-th swept value."""
     import jax
@@ -176,7 +186,7 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
 
     problem = stage.problem()
     xi = np.asarray(problem.target)
-    truth = stage.load_model("nl2") if settings.truth == "nl2" else stage.simulator()
+    truth = machine(settings.truth)
     models = {"LM": stage.load_model("lm"), "NL1": stage.load_model("nl1")}
     jacobians = {"LM": stage.load_jacobian("lm"), "NL1": stage.load_jacobian("nl1")}
     say("initial inputs: constant velocity, time-optimal (LM), refined (NL1) ...")

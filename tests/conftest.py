@@ -30,7 +30,7 @@ def lifted_matrix(n=N, m=2, tau=2.0, cross=0.05, seed=0):
     return np.kron(h, mix)
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def linear_system():
     """``f(u) = G u + c`` on a circle target, with limits that bind."""
     G = lifted_matrix()
@@ -46,7 +46,7 @@ def linear_system():
     return problem, plant, G, c
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def nonlinear_system():
     target = circle(radius=0.002)
     problem = jaxilc.TrackingProblem(target, DT, Qa=1e6, Ra=1e-2, a_max=1.0, j_max=40.0)

@@ -67,13 +67,21 @@ def test_invalid_flags_are_refused_before_any_work(tmp_path, capsys, flags, mess
     assert not (tmp_path / "never").exists()
 
 
-def test_truth_stage_smoke(tmp_path):
-    settings = reproduce.Settings(realizations=1, iterations=2, c_grid=(0.5,), truth="stage")
-    results = reproduce.reproduce(tmp_path, settings, progress=False)
-    assert results["settings"]["truth"] == "stage"
-    assert all((tmp_path / name).stat().st_size > 5000 for name in reproduce.FIGURES)
-    curves = results["studies"]["error_vs_iteration_init_xi"]
-    assert all(np.all(np.isfinite(c["median"])) for c in curves.values())
+def test_the_simulator_plays_the_machine_of_a_study():
+    # what truth="stage" changes in a reproduction: the simulator is the plant of the studies
+    import jaxilc
+    import jaxilc.stage as stage
+
+    truth = reproduce.machine("stage")
+    u0 = stage.initial_input("constant_velocity")
+    np.testing.assert_array_equal(truth(u0), stage.simulator()(u0))
+    policy = jaxilc.SQPILC(stage.problem(), stage.load_model("lm"), jacobian=stage.load_jacobian("lm"),
+                           constant_jacobian=True)
+    res = jaxilc.study(policy, truth, u0, iterations=2, realizations=1)
+    assert np.all(res.result.status == jaxilc.Status.SOLVED)
+    assert res.summary.median[0, -1] < 0.5 * res.summary.median[0, 0]
+    with pytest.raises(ValueError, match="truth must be one of"):
+        reproduce.machine("nl3")
 
 
 def test_findings_follow_the_figures():

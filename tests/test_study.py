@@ -39,20 +39,16 @@ def test_a_sweep_over_several_leaves_and_a_problem_weight_equals_separate_runs(l
     problem, plant, _, _ = linear_system
     policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(1.0, 0.5))
     cs, etas, ras = np.array([0.2, 0.9]), np.array([0.6, 1.0]), np.array([1e-3, 1e-1])
-    both = jaxilc.study(policy, plant, problem.target, iterations=3, realizations=1, noise_std=0.0,
-                        over=(lambda p: (p.step_size.c, p.step_size.eta0), (cs, etas)))
-    weight = jaxilc.study(policy, plant, problem.target, iterations=3, realizations=1, noise_std=0.0,
-                          over=(lambda p: p.problem.Ra, ras))
+    swept = jaxilc.study(policy, plant, problem.target, iterations=3, realizations=1, noise_std=0.0,
+                         over=(lambda p: (p.step_size.c, p.step_size.eta0, p.problem.Ra), (cs, etas, ras)))
+    assert [v.tolist() for v in swept.values] == [cs.tolist(), etas.tolist(), ras.tolist()]
     for i in range(2):
-        single = jaxilc.run(jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(etas[i], cs[i])),
-                            plant, problem.target, 3)
-        np.testing.assert_allclose(both.result.u[i, 0], single.u, rtol=1e-9, atol=1e-14)
         prob = jaxilc.TrackingProblem(problem.target, problem.dt, Qa=1e6, Ra=ras[i], v_max=0.2, a_max=2.0,
                                       j_max=100.0, workspace=(-0.03, 0.03))
-        single = jaxilc.run(jaxilc.SQPILC(prob, plant, step_size=jaxilc.power_decay(1.0, 0.5)),
+        single = jaxilc.run(jaxilc.SQPILC(prob, plant, step_size=jaxilc.power_decay(etas[i], cs[i])),
                             plant, problem.target, 3)
-        np.testing.assert_allclose(weight.result.u[i, 0], single.u, rtol=1e-9, atol=1e-14)
-    assert not np.allclose(weight.result.u[0, 0], weight.result.u[1, 0])
+        np.testing.assert_allclose(swept.result.u[i, 0], single.u, rtol=1e-9, atol=1e-14)
+    assert not np.allclose(swept.result.u[0, 0], swept.result.u[1, 0])
 
 
 def test_a_new_problem_policy_or_grid_of_the_same_shapes_reuses_the_compiled_study(linear_system):
