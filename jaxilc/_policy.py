@@ -105,6 +105,28 @@ def model_jacobian(model: Plant, u: jax.Array, mode: str = "fwd") -> jax.Array:
     return jac.reshape(n_out, u.size)
 
 
+def check_jacobian(jacobian, problem: TrackingProblem):
+    """``jacobian`` as a policy holds it: ``"fwd"``, ``"rev"``, a function ``u -> F`` or an
+    ``(N·m, N·m_u)`` array (a constant Jacobian)."""
+    if callable(jacobian) or (isinstance(jacobian, str) and jacobian in ("fwd", "rev")):
+        return jacobian
+    if isinstance(jacobian, str):
+        raise ValueError(f"jacobian must be 'fwd', 'rev', a function or an array, got {jacobian!r}")
+    jacobian = as_array(jacobian, "jacobian", ndim=2)
+    N, m = problem.n_samples, problem.n_outputs
+    if jacobian.shape[0] != N * m or jacobian.shape[1] % N:
+        raise ValueError(f"jacobian has shape {jacobian.shape} but the problem needs ({N * m}, N·m_u)")
+    return jacobian
+
+
+def jacobian_at(model: Plant, jacobian, u: jax.Array) -> jax.Array:
+    """:math:`F(u)` from a :func:`check_jacobian` value: a mode of :func:`model_jacobian`, a
+    function of ``u`` or a constant array."""
+    if isinstance(jacobian, str):
+        return model_jacobian(model, u, jacobian)
+    return jacobian(u) if callable(jacobian) else jacobian
+
+
 def psd_clip(M: jax.Array) -> jax.Array:
     """Nearest PSD matrix in Frobenius norm: eigenvalues below zero set to zero."""
     M = 0.5 * (M + M.T)
@@ -246,18 +268,8 @@ class SQPILC(Policy):
             raise ValueError(f"formulation must be 'condensed' or 'full', got {formulation!r}")
         if not isinstance(constant_jacobian, bool):
             raise ValueError(f"constant_jacobian must be a bool, got {constant_jacobian!r}")
-        if not (callable(jacobian) or isinstance(jacobian, str)):
-            jacobian = as_array(jacobian, "jacobian", ndim=2)
-            N, m = problem.n_samples, problem.n_outputs
-            if jacobian.shape[0] != N * m or jacobian.shape[1] % N:
-                raise ValueError(
-                    f"jacobian has shape {jacobian.shape} but the problem needs ({N * m}, N·m_u)"
-                )
-            constant_jacobian = True
-        elif not (callable(jacobian) or jacobian in ("fwd", "rev")):
-            raise ValueError(
-                f"jacobian must be 'fwd', 'rev', a function or an array, got {jacobian!r}"
-            )
+        jacobian = check_jacobian(jacobian, problem)
+        constant_jacobian = constant_jacobian or eqx.is_array(jacobian)
         if constant_jacobian and hessian == "exact":
             raise ValueError(
                 "hessian='exact' with a constant Jacobian: an affine model has no curvature; "
@@ -320,11 +332,7 @@ class SQPILC(Policy):
         )
 
     def _jacobian_at(self, u: jax.Array) -> jax.Array:
-        if callable(self.jacobian):
-            return self.jacobian(u)
-        if isinstance(self.jacobian, str):
-            return model_jacobian(self.model, u, self.jacobian)
-        return self.jacobian
+        return jacobian_at(self.model, self.jacobian, u)
 
     def _keep(self, u0: jax.Array) -> KeptQP:
         F = self._jacobian_at(u0)

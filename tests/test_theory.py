@@ -73,3 +73,23 @@ def test_iterates_stay_feasible_from_a_feasible_start(nonlinear_system):
     for order, lim in ((2, limits[0]), (3, limits[1])):
         assert max(float(jnp.abs(problem.difference(u, order)).max()) for u in result.u) > 0.99 * lim
     assert result.rms[-1] < 0.2 * result.rms[0]
+
+
+def test_a_constant_jacobian_and_unit_steps_are_constrained_lifted_qp_ilc(linear_system):
+    # the linear special case: with the fixed lifted model G and eta = 1, each trial solves
+    # min ||y_k + G (u - u_k) - Ξ||²_Qa + ||∂²u||²_Ra under the limits, on a plant G is not
+    problem, _, G, c = linear_system
+    from conftest import lifted_matrix
+
+    G_true = lifted_matrix(tau=3.0, cross=0.1, seed=1)
+
+    def plant(u):
+        return (G_true @ u.ravel() + c).reshape(u.shape)
+
+    policy = jaxilc.SQPILC(problem, lambda u: (G @ u.ravel()).reshape(u.shape), jacobian=G, step_size=1.0)
+    result = jaxilc.run(policy, plant, problem.target, 3)
+    assert np.all(np.asarray(result.status) == jaxilc.Status.SOLVED)
+    for k in range(3):
+        offset = np.asarray(result.y[k]).ravel() - G @ np.asarray(result.u[k]).ravel()
+        u_next, _ = reference_optimum(problem, G, offset)
+        np.testing.assert_allclose(result.u[k + 1], u_next, atol=1e-7 * np.abs(u_next).max())

@@ -1,0 +1,263 @@
+r"""The classic ILC laws behind the same :class:`Policy` interface as :class:`SQPILC`.
+
+Each trial ``k`` measures :math:`y_k` at :math:`u_k`; with the error
+:math:`e_k = \Xi - y_k` (flattened row-major, like every trajectory here) and
+:math:`Q = I_N \otimes Q_a` the problem's output weight:
+
+- :class:`GradientILC`: :math:`u_{k+1} = u_k + \beta\, F(u_k)^\top Q\, e_k`;
+- :class:`NormOptimalILC`: :math:`u_{k+1} = \arg\min_u \|e_k - F(u - u_k)\|_Q^2
+  + \|u - u_k\|_S^2 + \|u\|_R^2` (Amann, Owens & Rogers; with :math:`R` Norrlöf's form);
+- :class:`HeuristicILC`: :math:`u_{k+1} = \mathcal Q(u_k + \mathcal L e_k)`, a PD-type
+  learning filter :math:`\mathcal L` with a lead and a zero-phase low-pass :math:`\mathcal Q`.
+
+None of them knows the input limits: their iterates may leave them (SQP-ILC's QP keeps
+them). A measurement with NaN/inf is rejected as in SQP-ILC: the state stays, the status
+says ``BAD_MEASUREMENT``. The state is :class:`LawState`; ``StepInfo.dp`` is zero (these laws
+keep no output estimate), ``eta`` is 1 and ``qp_iterations`` 0.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from jaxilc._checks import as_array, check_nonnegative, check_positive, check_shape
+from jaxilc._policy import Plant, Policy, StepInfo, check_jacobian, jacobian_at
+from jaxilc._problem import TrackingProblem
+from jaxilc._solver import Status
+
+
+class LawState(NamedTuple):
+    """State of a classic law: the input ``u`` ``(N, m_u)``, the last measurement ``p``
+    ``(N, m)`` and the steps taken ``k``."""
+
+    u: jax.Array
+    p: jax.Array
+    k: jax.Array
+
+
+def _check_problem(problem) -> TrackingProblem:
+    if not isinstance(problem, TrackingProblem):
+        raise ValueError(f"problem must be a TrackingProblem, got {type(problem).__name__}")
+    return problem
+
+
+def _check_tol(tol) -> jax.Array:
+    tol = as_array(tol, "tol", ndim=0)
+    check_nonnegative(tol, "tol")
+    return tol
+
+
+class _Law(Policy):
+    """A law ``u_{k+1} = next_input(u_k, e_k)``; the guard and bookkeeping are shared."""
+
+    def init(self, u0, y0) -> LawState:
+        """State before the first step: ``u = u0``, ``p = y0``."""
+        u0 = self.check_input(u0)
+        y0 = as_array(y0, "y0", ndim=2)
+        check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
+        return LawState(u0, y0, jnp.zeros((), jnp.int32))
+
+    def next_input(self, u: jax.Array, e: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+    def update(self, state: LawState, y: jax.Array, active=True) -> tuple[LawState, StepInfo]:
+        """One step of the law (pure); a failed measurement leaves the state as it was."""
+        measured = jnp.all(jnp.isfinite(y))
+        y = jnp.where(measured, y, state.p)
+        du = jnp.where(measured, self.next_input(state.u, self.problem.target - y) - state.u, 0.0)
+        status = jnp.where(measured, jnp.int32(Status.SOLVED), jnp.int32(Status.BAD_MEASUREMENT))
+        new = LawState(state.u + du, y, state.k + measured.astype(state.k.dtype))
+        info = StepInfo(du, jnp.zeros_like(y), jnp.sqrt(jnp.sum(du**2)), jnp.ones(()), status,
+                        jnp.zeros((), jnp.int32))
+        return new, info
+
+    def _weighted_error(self, e: jax.Array) -> jax.Array:
+        return e @ self.problem.Qa  # Q e per sample (Qa symmetric)
+
+
+class _ModelLaw(_Law):
+    """A law that learns through a model's derivatives."""
+
+    model: Plant
+
+    def check_input(self, u, name: str = "u0") -> jax.Array:
+        u = super().check_input(u, name)
+        check_shape(jax.eval_shape(self.model, u).shape, self.problem.target.shape, "model output", "the target")
+        return u
+
+
+def _check_model(model) -> Plant:
+    if not callable(model):
+        raise ValueError("model must be a function u (N, m_u) -> y (N, m)")
+    return model
+
+
+class GradientILC(_ModelLaw):
+    r"""Gradient ILC: :math:`u_{k+1} = u_k + \beta\, F(u_k)^\top Q\, e_k`, the steepest
+    descent of :math:`\tfrac12\|e\|_Q^2` through the model.
+
+    On an LTI plant with lifted matrix :math:`G` and :math:`F = G` the error obeys
+    :math:`e_{k+1} = (I - \beta\, G G^\top Q)\, e_k`: it decreases monotonically in
+    :math:`\|\cdot\|_Q` for :math:`0 < \beta < 2 / \lambda_{max}(G^\top Q G)` and grows
+    beyond that.
+
+    Args:
+        problem: the :class:`TrackingProblem` (target and ``Qa``; limits are not enforced).
+        model: ``u (N, m_u) -> y (N, m)``, the source of :math:`F^\top v`.
+        gain: :math:`\beta > 0` (a leaf: sweep it with :func:`jaxilc.study`).
+        jacobian: ``None`` (default: :math:`F^\top v` as one reverse-mode product through
+            the model, no matrix), a function ``u -> F`` or an ``(N·m, N·m_u)`` array.
+        tol: :func:`jaxilc.run` freezes once ``||Δu|| < tol``.
+    """
+
+    gain: jax.Array
+    jacobian: object
+
+    def __init__(self, problem: TrackingProblem, model: Plant, *, gain, jacobian=None, tol=0.0):
+        self.problem = _check_problem(problem)
+        self.model = _check_model(model)
+        self.gain = as_array(gain, "gain", ndim=0)
+        check_positive(self.gain, "gain")
+        self.jacobian = None if jacobian is None else check_jacobian(jacobian, problem)
+        self.tol = _check_tol(tol)
+
+    def next_input(self, u, e):
+        v = self._weighted_error(e)
+        if self.jacobian is None:
+            _, pullback = jax.vjp(self.model, u)
+            (g,) = pullback(v)
+        else:
+            g = (jacobian_at(self.model, self.jacobian, u).T @ v.ravel()).reshape(u.shape)
+        return u + self.gain * g
+
+
+class NormOptimalILC(_ModelLaw):
+    r"""Norm-optimal ILC: the input that minimises the next trial's predicted cost
+
+    .. math::
+
+        u_{k+1} = \arg\min_u\ \|e_k - F (u - u_k)\|_Q^2 + \|u - u_k\|_S^2 + \|u\|_R^2
+        = u_k + (F^\top Q F + S + R)^{-1} (F^\top Q e_k - R\, u_k),
+
+    with :math:`F = F(u_k)`, :math:`S = s I`, :math:`R = r I` (Amann, Owens & Rogers 1996;
+    the input term is Norrlöf's). On an LTI plant with :math:`F = G` and :math:`r = 0` the
+    error obeys :math:`e_{k+1} = (I + G S^{-1} G^\top Q)^{-1} e_k`: it decreases
+    monotonically in :math:`\|\cdot\|_Q` for every :math:`s > 0`.
+
+    Args:
+        problem: the :class:`TrackingProblem` (target and ``Qa``; limits are not enforced).
+        model: ``u (N, m_u) -> y (N, m)``.
+        input_change_weight: :math:`s > 0` (a leaf).
+        input_weight: :math:`r \ge 0` (a leaf; default 0).
+        jacobian: ``"fwd"`` (default), ``"rev"``, a function ``u -> F`` or an array.
+        tol: :func:`jaxilc.run` freezes once ``||Δu|| < tol``.
+    """
+
+    input_change_weight: jax.Array
+    input_weight: jax.Array
+    jacobian: object
+
+    def __init__(self, problem: TrackingProblem, model: Plant, *, input_change_weight, input_weight=0.0,
+                 jacobian="fwd", tol=0.0):
+        self.problem = _check_problem(problem)
+        self.model = _check_model(model)
+        self.input_change_weight = as_array(input_change_weight, "input_change_weight", ndim=0)
+        check_positive(self.input_change_weight, "input_change_weight")
+        self.input_weight = as_array(input_weight, "input_weight", ndim=0)
+        check_nonnegative(self.input_weight, "input_weight")
+        self.jacobian = check_jacobian(jacobian, problem)
+        self.tol = _check_tol(tol)
+
+    def next_input(self, u, e):
+        F = jacobian_at(self.model, self.jacobian, u)
+        Qa = self.problem.Qa
+        QF = (Qa @ F.reshape(self.problem.n_samples, Qa.shape[0], -1)).reshape(F.shape)
+        H = F.T @ QF + (self.input_change_weight + self.input_weight) * jnp.eye(u.size)
+        rhs = QF.T @ e.ravel() - self.input_weight * u.ravel()
+        du = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(H), rhs)
+        return u + du.reshape(u.shape)
+
+
+class HeuristicILC(_Law):
+    r"""Heuristic (P/PD-type) ILC with a lead and a zero-phase Q filter:
+    :math:`u_{k+1} = \mathcal Q(u_k + \mathcal L e_k)` per axis, with
+
+    .. math::
+
+        (\mathcal L e)(i) = k_p\, e(i + \ell) + k_d\, \frac{e(i + \ell) - e(i + \ell - 1)}{dt}
+
+    (samples beyond the trial count as zero) and :math:`\mathcal Q` a symmetric Gaussian
+    kernel (zero phase; non-causal, which is allowed: it filters a whole trial between
+    experiments), its magnitude :math:`1/\sqrt2` at ``q_cutoff`` Hz, rows normalised to unit
+    DC gain. On an LTI plant with lifted :math:`G` and no Q filter the
+    error obeys :math:`e_{k+1} = (I - G L) e_k`: monotone in the 2-norm when
+    :math:`\|I - G L\|_2 < 1`, convergent (perhaps after a transient growth) iff the
+    spectral radius of :math:`I - G L` is below 1, divergent above 1.
+
+    Args:
+        problem: the :class:`TrackingProblem` (target, ``dt``); the law needs as many inputs
+            as outputs.
+        kp, kd: learning gains, scalars or per axis ``(m,)`` (leaves).
+        lead: the lead :math:`\ell \ge 0` in samples (static), typically the plant's delay
+            plus one.
+        q_cutoff: the Q filter's cutoff in Hz (a leaf), or ``None`` for no Q filter.
+        tol: :func:`jaxilc.run` freezes once ``||Δu|| < tol``.
+    """
+
+    kp: jax.Array
+    kd: jax.Array
+    q_cutoff: jax.Array | None
+    lead: int = eqx.field(static=True)
+
+    def __init__(self, problem: TrackingProblem, *, kp, kd=0.0, lead: int = 1, q_cutoff=None, tol=0.0):
+        self.problem = _check_problem(problem)
+        m = problem.n_outputs
+        self.kp, self.kd = (self._gain(g, name, m) for g, name in ((kp, "kp"), (kd, "kd")))
+        if isinstance(lead, bool) or not isinstance(lead, int) or not 0 <= lead < problem.n_samples:
+            raise ValueError(f"lead must be an int in [0, N) samples, got {lead!r}")
+        self.lead = lead
+        self.q_cutoff = None
+        if q_cutoff is not None:
+            self.q_cutoff = as_array(q_cutoff, "q_cutoff", ndim=0)
+            check_positive(self.q_cutoff, "q_cutoff")
+        self.tol = _check_tol(tol)
+
+    @staticmethod
+    def _gain(g, name, m):
+        g = as_array(g, name, ndim=(0, 1))
+        if g.ndim and g.shape[0] != m:
+            raise ValueError(f"{name} has {g.shape[0]} axes but the target has {m}")
+        return g
+
+    def check_input(self, u, name: str = "u0") -> jax.Array:
+        u = super().check_input(u, name)
+        check_shape(u.shape, self.problem.target.shape, name, "a heuristic law (as many inputs as outputs)")
+        return u
+
+    def learning(self, e: jax.Array) -> jax.Array:
+        r""":math:`\mathcal L e`, ``(N, m)``."""
+        N, dt = e.shape[0], self.problem.dt
+        ahead = jnp.concatenate([e, jnp.zeros((self.lead + 1, e.shape[1]))])  # e(i), zero past N - 1
+        at = ahead[self.lead:self.lead + N]
+        before = ahead[self.lead - 1:self.lead - 1 + N] if self.lead else jnp.concatenate(
+            [jnp.zeros((1, e.shape[1])), e[:-1]])
+        kp, kd = (jnp.reshape(g, (1, -1)) for g in (self.kp, self.kd))
+        return kp * at + kd * (at - before) / dt
+
+    def q_filter(self, u: jax.Array) -> jax.Array:
+        r""":math:`\mathcal Q u`, ``(N, m)``: the zero-phase Gaussian low-pass (identity without
+        a cutoff)."""
+        if self.q_cutoff is None:
+            return u
+        N, dt = u.shape[0], self.problem.dt
+        sigma = jnp.sqrt(jnp.log(2.0)) / (2 * jnp.pi * self.q_cutoff * dt)  # in samples
+        lags = jnp.arange(N)[:, None] - jnp.arange(N)[None, :]
+        W = jnp.exp(-0.5 * (lags / sigma) ** 2)
+        return (W / W.sum(axis=1, keepdims=True)) @ u
+
+    def next_input(self, u, e):
+        return self.q_filter(u + self.learning(e))

@@ -1,0 +1,172 @@
+"""The classic ILC laws against their theory: minimisers, error recursions, convergence
+conditions; through run, study (swept over a gain) and step."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxilc
+
+
+def q_norms(res, problem):
+    """||e_k||_2 per trial of a result (Qa is a scalar times I here, so the Q-norm is a multiple)."""
+    return np.sqrt(problem.n_samples) * np.asarray(res.rms)
+
+
+def errors(res, plant, problem):
+    return np.stack([np.asarray(problem.target - plant(u)).ravel() for u in res.u])
+
+
+def test_norm_optimal_step_is_the_least_squares_minimiser(nonlinear_system):
+    problem, plant, model = nonlinear_system
+    s, r = 1e5, 3e5  # both of the order of F^T Q F (lambda_max 3e6), so each term counts
+    policy = jaxilc.NormOptimalILC(problem, model, input_change_weight=s, input_weight=r)
+    u = problem.target
+    y = plant(u)
+    state, info = policy.update(policy.init(u, y), y)
+    # the same cost as one stacked least-squares problem, solved by SVD
+    F = np.asarray(jaxilc.model_jacobian(model, u))
+    q = np.sqrt(float(problem.Qa[0, 0]))
+    e = np.asarray(problem.target - y).ravel()
+    A = np.vstack([q * F, np.sqrt(s) * np.eye(u.size), np.sqrt(r) * np.eye(u.size)])
+    b = np.concatenate([q * e, np.zeros(u.size), -np.sqrt(r) * np.asarray(u).ravel()])
+    du = np.linalg.lstsq(A, b, rcond=None)[0]
+    np.testing.assert_allclose(np.asarray(info.du).ravel(), du, rtol=1e-8, atol=1e-14)
+    np.testing.assert_allclose(state.u, u + du.reshape(u.shape), rtol=1e-12, atol=1e-15)
+    assert info.status == jaxilc.Status.SOLVED and float(jnp.max(jnp.abs(info.dp))) == 0.0
+
+
+def test_norm_optimal_error_recursion_and_monotone_decrease(linear_system):
+    problem, plant, G, _ = linear_system
+    s = 1e5  # a contraction of a few per trial: smaller s lands at round-off in one step
+    policy = jaxilc.NormOptimalILC(problem, plant, input_change_weight=s, jacobian=G)
+    res = jaxilc.run(policy, plant, problem.target, 5)
+    e = errors(res, plant, problem)
+    Q = float(problem.Qa[0, 0]) * np.eye(G.shape[0])
+    step = np.linalg.inv(np.eye(G.shape[0]) + G @ G.T @ Q / s)
+    for k in range(5):
+        np.testing.assert_allclose(e[k + 1], step @ e[k], rtol=1e-7, atol=1e-12 * np.abs(e[k]).max())
+    assert np.all(np.diff(q_norms(res, problem)) < 0)
+
+
+def test_gradient_ilc_converges_below_two_over_lambda_max_and_diverges_above(linear_system):
+    problem, plant, G, _ = linear_system
+    Q = float(problem.Qa[0, 0])
+    lam = np.linalg.eigvalsh(Q * G.T @ G).max()
+    betas = np.array([0.5, 1.9, 2.1]) / lam
+    policy = jaxilc.GradientILC(problem, plant, gain=betas[0])
+    res = jaxilc.study(policy, plant, problem.target, iterations=60, realizations=1, noise_std=0.0,
+                       over=(lambda p: p.gain, betas))
+    rms = res.result.rms[:, 0]
+    assert np.all(np.diff(rms[0]) < 0) and np.all(np.diff(rms[1]) < 0)
+    assert rms[2, -1] > 10 * rms[2, 0]
+    # the exact recursion e_{k+1} = (I - beta G G^T Q) e_k, and the adjoint path equals the matrix one
+    e = np.stack([np.asarray(problem.target - plant(u)).ravel() for u in res.result.u[0, 0, :4]])
+    M = np.eye(G.shape[0]) - betas[0] * Q * G @ G.T
+    for k in range(3):
+        np.testing.assert_allclose(e[k + 1], M @ e[k], rtol=1e-7, atol=1e-12 * np.abs(e[k]).max())
+    with_matrix = jaxilc.run(jaxilc.GradientILC(problem, plant, gain=betas[0], jacobian=G), plant, problem.target, 3)
+    np.testing.assert_allclose(with_matrix.u, res.result.u[0, 0, :4], rtol=1e-10, atol=1e-15)
+
+
+def test_heuristic_law_follows_the_norm_and_the_spectral_radius_of_its_error_map(linear_system):
+    problem, plant, G, _ = linear_system
+    policy = jaxilc.HeuristicILC(problem, kp=1.0, lead=0)
+    n = G.shape[0]
+    L = np.asarray(jax.jacfwd(lambda e: policy.learning(e.reshape(problem.target.shape)).ravel())(jnp.zeros(n)))
+    np.testing.assert_allclose(L, np.eye(n))  # kp = 1, kd = 0, no lead: the identity
+    # M(kp) = I - kp G: pick, by the theory, a gain of each kind on a fine grid
+    grid = np.linspace(0.01, 4.0, 400)
+    norm = np.array([np.linalg.norm(np.eye(n) - k * G, 2) for k in grid])
+    rho = np.array([np.abs(np.linalg.eigvals(np.eye(n) - k * G)).max() for k in grid])
+    monotone = grid[norm < 0.99][0]
+    transient = grid[(rho < 0.9) & (norm > 1.05)][0]
+    diverging = grid[rho > 1.05][-1]
+    gains = np.array([monotone, transient, diverging])
+    res = jaxilc.study(policy, plant, problem.target, iterations=80, realizations=1, noise_std=0.0,
+                       over=(lambda p: p.kp, gains))
+    rms = res.result.rms[:, 0]
+    assert np.all(np.diff(rms[0]) < 1e-12 * rms[0, 0])
+    assert rms[1, -1] < 1e-2 * rms[1, 0]
+    assert rms[2, -1] > 1e2 * rms[2, 0]
+    # e_{k+1} = (I - G L) e_k exactly
+    e = np.stack([np.asarray(problem.target - plant(u)).ravel() for u in res.result.u[1, 0, :4]])
+    M = np.eye(n) - transient * G
+    for k in range(3):
+        np.testing.assert_allclose(e[k + 1], M @ e[k], rtol=1e-7, atol=1e-12 * np.abs(e[k]).max())
+
+
+def test_learning_filter_lead_and_derivative(linear_system):
+    problem, _, _, _ = linear_system
+    N, dt = problem.n_samples, problem.dt
+    e = jnp.asarray(np.random.default_rng(0).standard_normal((N, 2)))
+    policy = jaxilc.HeuristicILC(problem, kp=jnp.array([2.0, 3.0]), kd=0.5, lead=2)
+    ahead = np.vstack([np.asarray(e), np.zeros((3, 2))])
+    want = np.array([2.0, 3.0]) * ahead[2:N + 2] + 0.5 * (ahead[2:N + 2] - ahead[1:N + 1]) / dt
+    np.testing.assert_allclose(policy.learning(e), want, rtol=1e-12)
+
+
+def test_q_filter_is_zero_phase_with_unit_dc_gain_and_half_power_at_its_cutoff():
+    N, dt, fc = 400, 1e-3, 20.0
+    problem = jaxilc.TrackingProblem(jnp.zeros((N, 1)), dt)
+    policy = jaxilc.HeuristicILC(problem, kp=1.0, q_cutoff=fc)
+    np.testing.assert_allclose(policy.q_filter(jnp.ones((N, 1))), 1.0, rtol=1e-12)
+    pulse = jnp.zeros((N, 1)).at[N // 2].set(1.0)
+    out = np.asarray(policy.q_filter(pulse))[:, 0]
+    np.testing.assert_allclose(out[N // 2 - 50:N // 2], out[N // 2 + 50:N // 2:-1], rtol=1e-12)  # symmetric
+    t = np.arange(N) * dt
+    wave = jnp.asarray(np.sin(2 * np.pi * fc * t))[:, None]
+    mid = slice(N // 4, 3 * N // 4)
+    gain = np.abs(np.asarray(policy.q_filter(wave))[mid]).max()
+    assert gain == pytest.approx(1 / np.sqrt(2), abs=0.01)
+
+
+@pytest.mark.parametrize("make", [
+    lambda p, m: jaxilc.GradientILC(p, m, gain=3e-7),  # 1 / lambda_max(F^T Q F)
+    lambda p, m: jaxilc.NormOptimalILC(p, m, input_change_weight=1e-3),
+    lambda p, m: jaxilc.HeuristicILC(p, kp=0.3, kd=0.001, lead=1, q_cutoff=20.0),
+], ids=["gradient", "norm_optimal", "heuristic"])
+def test_step_by_step_equals_run_and_a_failed_measurement_keeps_the_state(nonlinear_system, make):
+    problem, plant, model = nonlinear_system
+    policy = make(problem, model)
+    u0 = problem.target
+    res = jaxilc.run(policy, plant, u0, 3)
+    y = plant(u0)
+    state = policy.init(u0, y)
+    for k in range(3):
+        state, info = policy.step(state, y)
+        np.testing.assert_allclose(policy.input(state), res.u[k + 1], rtol=1e-10, atol=1e-15)
+        y = plant(policy.input(state))
+    assert res.rms[-1] < res.rms[0]
+    kept, info = policy.step(state, jnp.full_like(y, jnp.nan))
+    assert info.status == jaxilc.Status.BAD_MEASUREMENT
+    np.testing.assert_array_equal(kept.u, state.u)
+    np.testing.assert_array_equal(kept.p, state.p)
+
+
+@pytest.mark.parametrize("make,match", [
+    (lambda p, m: jaxilc.GradientILC(p, m, gain=0.0), "gain must be positive"),
+    (lambda p, m: jaxilc.GradientILC(p, m, gain=jnp.ones(2)), "gain must have ndim"),
+    (lambda p, m: jaxilc.GradientILC(p, m, gain=1.0, jacobian=jnp.ones((3, 3))), "jacobian has shape"),
+    (lambda p, m: jaxilc.GradientILC(p.target, m, gain=1.0), "problem must be a TrackingProblem"),
+    (lambda p, m: jaxilc.NormOptimalILC(p, m, input_change_weight=0.0), "input_change_weight must be positive"),
+    (lambda p, m: jaxilc.NormOptimalILC(p, m, input_change_weight=1.0, input_weight=-1.0), "input_weight"),
+    (lambda p, m: jaxilc.NormOptimalILC(p, 3.0, input_change_weight=1.0), "model must be a function"),
+    (lambda p, m: jaxilc.HeuristicILC(p, kp=jnp.ones(3)), "kp has 3 axes"),
+    (lambda p, m: jaxilc.HeuristicILC(p, kp=1.0, lead=-1), "lead must be an int"),
+    (lambda p, m: jaxilc.HeuristicILC(p, kp=1.0, lead=1.5), "lead must be an int"),
+    (lambda p, m: jaxilc.HeuristicILC(p, kp=1.0, q_cutoff=0.0), "q_cutoff must be positive"),
+    (lambda p, m: jaxilc.HeuristicILC(p, kp=1.0, tol=-1.0), "tol must be non-negative"),
+])
+def test_classic_laws_reject_bad_arguments(nonlinear_system, make, match):
+    problem, _, model = nonlinear_system
+    with pytest.raises(ValueError, match=match):
+        make(problem, model)
+
+
+def test_a_heuristic_law_needs_as_many_inputs_as_outputs(linear_system):
+    problem, _, _, _ = linear_system
+    policy = jaxilc.HeuristicILC(problem, kp=1.0)
+    with pytest.raises(ValueError, match="as many inputs as outputs"):
+        policy.init(jnp.zeros((problem.n_samples, 3)), problem.target)
