@@ -11,6 +11,7 @@ from jaxilc._classic import GradientILC as GradientILC  # noqa: E402
 from jaxilc._classic import HeuristicILC as HeuristicILC  # noqa: E402
 from jaxilc._classic import LawState as LawState  # noqa: E402
 from jaxilc._classic import NormOptimalILC as NormOptimalILC  # noqa: E402
+from jaxilc._classic import lifted_convergence as lifted_convergence  # noqa: E402
 from jaxilc._policy import SQPILC as SQPILC  # noqa: E402
 from jaxilc._policy import ILCState as ILCState  # noqa: E402
 from jaxilc._policy import Policy as Policy  # noqa: E402

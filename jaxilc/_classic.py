@@ -261,3 +261,40 @@ class HeuristicILC(_Law):
 
     def next_input(self, u, e):
         return self.q_filter(u + self.learning(e))
+
+
+class Convergence(NamedTuple):
+    r"""How a policy iterates on an LTI plant :math:`y = G u + c` near ``u``:
+    ``T`` :math:`= \partial u_{k+1} / \partial u_k` (the lifted input map, ``(N·m_u, N·m_u)``),
+    its ``spectral_radius`` (below 1: the iteration converges, after a transient growth
+    perhaps; above 1: it diverges) and its induced 2-``norm`` (below 1: the distance to the
+    fixed point shrinks every trial)."""
+
+    T: jax.Array
+    spectral_radius: jax.Array
+    norm: jax.Array
+
+
+def lifted_convergence(policy: Policy, G, u=None) -> Convergence:
+    r"""The convergence condition of ``policy`` on the lifted plant :math:`y = G u`, checked
+    before a run. For a linear law :math:`u_{k+1} = \mathcal Q(u_k + \mathcal L e_k)` the map
+    is :math:`T = \mathcal Q (I - \mathcal L G)`, whatever the plant's offset; for
+    :class:`GradientILC` :math:`I - \beta G^\top Q G`. It is computed by differentiating one
+    ``update`` through the plant at ``u`` (default zeros), so it holds for any policy: for
+    SQP-ILC it is the local map where the active set does not change."""
+    if not isinstance(policy, Policy):
+        raise ValueError(f"policy must be a jaxilc Policy, got {type(policy).__name__}")
+    G = as_array(G, "G", ndim=2)
+    shape = policy.problem.target.shape
+    if G.shape[0] != shape[0] * shape[1] or G.shape[1] % shape[0]:
+        raise ValueError(f"G has shape {G.shape} but the problem needs ({shape[0] * shape[1]}, N·m_u)")
+    u = jnp.zeros((shape[0], G.shape[1] // shape[0])) if u is None else policy.check_input(u, "u")
+
+    def next_input(flat):
+        x = flat.reshape(u.shape)
+        y = (G @ flat).reshape(shape)
+        new, _ = policy.update(policy.init(x, y), y)
+        return policy.input(new).ravel()
+
+    T = jax.jacfwd(next_input)(u.ravel())
+    return Convergence(T, jnp.max(jnp.abs(jnp.linalg.eigvals(T))), jnp.linalg.norm(T, 2))

@@ -170,3 +170,27 @@ def test_a_heuristic_law_needs_as_many_inputs_as_outputs(linear_system):
     policy = jaxilc.HeuristicILC(problem, kp=1.0)
     with pytest.raises(ValueError, match="as many inputs as outputs"):
         policy.init(jnp.zeros((problem.n_samples, 3)), problem.target)
+
+
+def test_lifted_convergence_is_the_known_input_map_and_predicts_the_run(linear_system):
+    problem, plant, G, _ = linear_system
+    n = G.shape[0]
+    Q = float(problem.Qa[0, 0])
+    beta = 1.0 / np.linalg.eigvalsh(Q * G.T @ G).max()
+    check = jaxilc.lifted_convergence(jaxilc.GradientILC(problem, plant, gain=beta), G)
+    np.testing.assert_allclose(check.T, np.eye(n) - beta * Q * G.T @ G, rtol=1e-10, atol=1e-12)
+    heuristic = jaxilc.HeuristicILC(problem, kp=0.8, kd=1e-3, lead=1, q_cutoff=15.0)
+    check = jaxilc.lifted_convergence(heuristic, G)
+    eye = jnp.eye(n)
+    to_traj = lambda f: jax.vmap(lambda col: f(col.reshape(problem.target.shape)).ravel(), 1, 1)(eye)  # noqa: E731
+    Qf, L = np.asarray(to_traj(heuristic.q_filter)), np.asarray(to_traj(heuristic.learning))
+    np.testing.assert_allclose(check.T, Qf @ (np.eye(n) - L @ G), rtol=1e-9, atol=1e-12)
+    assert float(check.spectral_radius) == pytest.approx(np.abs(np.linalg.eigvals(Qf @ (np.eye(n) - L @ G))).max())
+    assert float(check.norm) == pytest.approx(np.linalg.norm(Qf @ (np.eye(n) - L @ G), 2))
+    # the prediction holds in a run: the distance to the fixed point shrinks by at most the norm
+    res = jaxilc.run(heuristic, plant, problem.target, 30)
+    u = np.asarray(res.u).reshape(31, -1)
+    d = np.linalg.norm(u[1:] - u[:-1], axis=1)  # u_{k+1} - u_k = T (u_k - u_{k-1})
+    assert np.all(d[1:] <= float(check.norm) * d[:-1] * (1 + 1e-9))
+    with pytest.raises(ValueError, match="G has shape"):
+        jaxilc.lifted_convergence(heuristic, np.ones((3, 3)))
