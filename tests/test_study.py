@@ -108,3 +108,13 @@ def test_study_needs_a_policy(linear_system):
     problem, plant, _, _ = linear_system
     with pytest.raises(ValueError, match="policy must be a jaxilc Policy"):
         jaxilc.study(problem, plant, problem.target, iterations=2)
+
+
+def test_an_optax_schedule_is_a_step_size(linear_system):
+    import optax
+
+    problem, plant, _, _ = linear_system
+    policy = jaxilc.SQPILC(problem, plant, step_size=optax.exponential_decay(0.9, 1, 0.5))
+    res = jaxilc.run(policy, plant, problem.target, 3)
+    np.testing.assert_allclose(res.eta, 0.9 * 0.5 ** np.arange(1, 4), rtol=1e-6)
+    assert np.all(np.asarray(res.status) == jaxilc.Status.SOLVED)
