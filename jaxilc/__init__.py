@@ -10,6 +10,8 @@ jax.config.update("jax_enable_x64", True)
 from jaxilc._classic import GradientILC as GradientILC  # noqa: E402
 from jaxilc._classic import HeuristicILC as HeuristicILC  # noqa: E402
 from jaxilc._classic import LawState as LawState  # noqa: E402
+from jaxilc._classic import ModelFreeILC as ModelFreeILC  # noqa: E402
+from jaxilc._classic import ModelFreeState as ModelFreeState  # noqa: E402
 from jaxilc._classic import NormOptimalILC as NormOptimalILC  # noqa: E402
 from jaxilc._classic import lifted_convergence as lifted_convergence  # noqa: E402
 from jaxilc._policy import SQPILC as SQPILC  # noqa: E402

@@ -9,6 +9,8 @@ Each trial ``k`` measures :math:`y_k` at :math:`u_k`; with the error
   + \|u - u_k\|_S^2 + \|u\|_R^2` (Amann, Owens & Rogers; with :math:`R` Norrlöf's form);
 - :class:`HeuristicILC`: :math:`u_{k+1} = \mathcal Q(u_k + \mathcal L e_k)`, a PD-type
   learning filter :math:`\mathcal L` with a lead and a zero-phase low-pass :math:`\mathcal Q`.
+- :class:`ModelFreeILC`: :class:`GradientILC`'s step with :math:`G^\top Q e_k` measured by a
+  time-reversed probe experiment instead of a model.
 
 None of them knows the input limits: their iterates may leave them (SQP-ILC's QP keeps
 them). A measurement with NaN/inf is rejected as in SQP-ILC: the state stays, the status
@@ -298,3 +300,104 @@ def lifted_convergence(policy: Policy, G, u=None) -> Convergence:
 
     T = jax.jacfwd(next_input)(u.ravel())
     return Convergence(T, jnp.max(jnp.abs(jnp.linalg.eigvals(T))), jnp.linalg.norm(T, 2))
+
+
+class ModelFreeState(NamedTuple):
+    """State of :class:`ModelFreeILC`: the input ``u``, the measurement ``p`` at ``u``, the
+    gradient steps taken ``k``, ``probing`` (the next experiment is the probe ``u + delta``),
+    the probe ``delta`` and its scale (``delta = probe · J v / scale``), and the norm of the
+    last gradient step."""
+
+    u: jax.Array
+    p: jax.Array
+    k: jax.Array
+    probing: jax.Array
+    delta: jax.Array
+    scale: jax.Array
+    last_norm: jax.Array
+
+
+class ModelFreeILC(Policy):
+    r"""Model-free gradient ILC by time reversal (after Huo, Freeman & Liu): the gradient
+    :math:`G^\top Q e_k` of :math:`\tfrac12\|e\|_Q^2` is measured by one extra experiment.
+
+    With :math:`J` the time reversal of a trajectory and :math:`v = Q e_k`, the probe
+    :math:`u_k + \delta`, :math:`\delta = a\, J v / \max|v|`, gives
+    :math:`y' - y_k = G\delta`, and :math:`J (y' - y_k) \max|v| / a = J G J\, v`, which is
+    :math:`G^\top v` for a time-invariant plant whose impulse-response blocks are symmetric
+    (single-axis, or decoupled axes; an approximation otherwise, and for a nonlinear plant
+    the probe's amplitude :math:`a` sets the linearisation error). Then
+    :math:`u_{k+1} = u_k + \beta\, G^\top Q e_k`, as :class:`GradientILC` with
+    :math:`F = G`, from two experiments per step.
+
+    Every experiment is one step of :func:`jaxilc.run`: the trial at :math:`u_k` and then the
+    probe, so ``K`` run iterations are ``K/2`` gradient steps and every extra experiment is
+    counted (``result.u`` holds the probes too). ``StepInfo.du`` is zero on the probe's
+    request; ``step_norm`` reports the last gradient step.
+
+    Args:
+        problem: the :class:`TrackingProblem` (target, ``Qa``); as many inputs as outputs.
+        gain: :math:`\beta > 0` (a leaf).
+        probe: the probe's amplitude :math:`a > 0` in input units (a leaf).
+        tol: :func:`jaxilc.run` freezes once a gradient step is below ``tol``.
+    """
+
+    gain: jax.Array
+    probe: jax.Array
+
+    def __init__(self, problem: TrackingProblem, *, gain, probe, tol=0.0):
+        self.problem = _check_problem(problem)
+        self.gain = as_array(gain, "gain", ndim=0)
+        check_positive(self.gain, "gain")
+        self.probe = as_array(probe, "probe", ndim=0)
+        check_positive(self.probe, "probe")
+        self.tol = _check_tol(tol)
+
+    def check_input(self, u, name: str = "u0") -> jax.Array:
+        u = super().check_input(u, name)
+        check_shape(u.shape, self.problem.target.shape, name, "a model-free law (as many inputs as outputs)")
+        return u
+
+    def init(self, u0, y0) -> ModelFreeState:
+        """State before the first step; the first ``update``, with ``y0`` again (as for every
+        policy), sets the first probe."""
+        u0 = self.check_input(u0)
+        y0 = as_array(y0, "y0", ndim=2)
+        check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
+        none_yet = jnp.full((), jnp.inf)  # no gradient step yet: never below tol
+        return ModelFreeState(u0, y0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros_like(u0),
+                              jnp.ones(()), none_yet)
+
+    def input(self, state: ModelFreeState) -> jax.Array:
+        return jnp.where(state.probing, state.u + state.delta, state.u)
+
+    def _probe_at(self, y):
+        v = (self.problem.target - y) @ self.problem.Qa
+        scale = jnp.max(jnp.abs(v))
+        safe = jnp.where(scale > 0, scale, 1.0)
+        return self.probe * v[::-1] / safe, safe
+
+    def update(self, state: ModelFreeState, y: jax.Array, active=True):
+        """The probe's measurement makes a gradient step; the trial's measurement sets the
+        next probe (pure); a failed measurement leaves the state as it was."""
+        measured = jnp.all(jnp.isfinite(y))
+        y = jnp.where(measured, y, state.p)
+        gradient = (y - state.p)[::-1] * state.scale / self.probe  # J (y' - y_k) max|v| / a
+        du = jnp.where(state.probing & measured, self.gain * gradient, 0.0)
+        delta, scale = self._probe_at(y)
+        norm = jnp.sqrt(jnp.sum(du**2))
+        stepped = state.probing & measured
+        new = ModelFreeState(
+            u=state.u + du,
+            p=jnp.where(state.probing, state.p, y),
+            k=state.k + stepped.astype(state.k.dtype),
+            probing=jnp.where(measured, ~state.probing, state.probing),
+            delta=jnp.where(state.probing | ~measured, state.delta, delta),
+            scale=jnp.where(state.probing | ~measured, state.scale, scale),
+            last_norm=jnp.where(stepped, norm, state.last_norm),
+        )
+        status = jnp.where(measured, jnp.int32(Status.SOLVED), jnp.int32(Status.BAD_MEASUREMENT))
+        # a trial's measurement is no step: report the last gradient step (tol freezes on it)
+        step_norm = jnp.where(stepped, norm, state.last_norm)
+        info = StepInfo(du, jnp.zeros_like(y), step_norm, jnp.ones(()), status, jnp.zeros((), jnp.int32))
+        return new, info

@@ -194,3 +194,44 @@ def test_lifted_convergence_is_the_known_input_map_and_predicts_the_run(linear_s
     assert np.all(d[1:] <= float(check.norm) * d[:-1] * (1 + 1e-9))
     with pytest.raises(ValueError, match="G has shape"):
         jaxilc.lifted_convergence(heuristic, np.ones((3, 3)))
+
+
+def toeplitz_plant(n, tau=2.0, gain=0.4):
+    """A time-invariant two-axis lifted plant with decoupled (symmetric) impulse-response blocks."""
+    lags = np.subtract.outer(np.arange(n), np.arange(n))
+    h = np.where(lags >= 0, gain * np.exp(-np.maximum(lags, 0) / tau), 0.0)
+    return np.kron(h, np.diag([1.0, 0.7]))
+
+
+def test_model_free_ilc_measures_the_gradient_and_equals_gradient_ilc_every_second_trial(linear_system):
+    problem, _, _, _ = linear_system
+    n = problem.n_samples
+    G = toeplitz_plant(n)
+    np.testing.assert_allclose(G.T, G[::-1, ::-1].reshape(n, 2, n, 2)[:, ::-1, :, ::-1].reshape(2 * n, 2 * n))
+    c = 1e-4 * np.ones(2 * n)
+
+    def plant(u):
+        return (G @ u.ravel() + c).reshape(u.shape)
+
+    beta = 0.5 / np.linalg.eigvalsh(float(problem.Qa[0, 0]) * G.T @ G).max()
+    free = jaxilc.ModelFreeILC(problem, gain=beta, probe=1e-3)
+    res = jaxilc.run(free, plant, problem.target, 8)  # 4 gradient steps, 9 experiments
+    grad = jaxilc.run(jaxilc.GradientILC(problem, plant, gain=beta, jacobian=G), plant, problem.target, 4)
+    np.testing.assert_allclose(res.u[::2], grad.u, rtol=1e-8, atol=1e-12 * float(np.abs(grad.u).max()))
+    np.testing.assert_allclose(res.rms[::2], grad.rms, rtol=1e-8)
+    assert not np.allclose(res.u[1], res.u[0])  # the probe is an experiment of its own
+    # swept over its gain in a study, and step by step as on a machine
+    swept = jaxilc.study(free, plant, problem.target, iterations=8, realizations=1, noise_std=0.0,
+                         over=(lambda p: p.gain, np.array([beta, 2 * beta])))
+    np.testing.assert_allclose(swept.result.u[0, 0], res.u, rtol=1e-10, atol=1e-15)
+    y = plant(problem.target)
+    state = free.init(problem.target, y)
+    for k in range(4):
+        state, _ = free.step(state, y)
+        y = plant(free.input(state))
+        np.testing.assert_allclose(free.input(state), res.u[k + 1], rtol=1e-10, atol=1e-15)
+    kept, info = free.step(state, jnp.full_like(y, jnp.nan))
+    assert info.status == jaxilc.Status.BAD_MEASUREMENT
+    np.testing.assert_array_equal(free.input(kept), free.input(state))
+    with pytest.raises(ValueError, match="probe must be positive"):
+        jaxilc.ModelFreeILC(problem, gain=1.0, probe=0.0)
