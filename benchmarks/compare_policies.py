@@ -6,7 +6,8 @@ demo servo with strong friction (a linear servo model). Every policy gets the sa
 of experiments, the same noise (1 µm, seed 0) and the same start; model-free ILC spends two
 experiments per step. The heuristic law is designed with ``jaxilc.lifted_convergence`` on G
 (lead and gain with the smallest spectral radius of Q(I - LG)). Prints a table and writes
-``docs/figures/policies_<task>.png``.
+``docs/figures/policies_<task>.png`` and ``heuristic_condition_<task>.png`` (the design's
+frequency-domain condition on G, ``jaxilc.frequency_condition``).
 
     python benchmarks/compare_policies.py [--experiments 20] [--out docs/figures]
 """
@@ -22,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxilc
+from jaxilc import plots
 
 
 def limit_ratio(problem, u) -> np.ndarray:
@@ -92,11 +94,16 @@ def main():
     K = args.experiments
     for name, problem, truth, model, G, u0 in (letter(), servo()):
         t0 = time.perf_counter()
+        chosen = policies(problem, model, G)
         runs = {label: jaxilc.run(p, truth, u0, K, key=jax.random.key(0), noise_std=jaxilc.NOISE_STD)
-                for label, p in policies(problem, model, G).items()}
+                for label, p in chosen.items()}
+        heuristic = next(label for label in chosen if label.startswith("heuristic"))
+        cond = jaxilc.frequency_condition(chosen[heuristic], G)
+        plots.convergence_gain(args.out / f"heuristic_condition_{name}.png", cond.frequency_hz,
+                               {heuristic: cond.gain}, title=f"{name}: the heuristic design on the model G")
         print(f"\n{name}: N = {problem.n_samples}, {K} experiments after the first, 1 um noise "
               f"({time.perf_counter() - t0:.0f} s); the start uses {limit_ratio(problem, u0[None])[0]:.2f}x "
-              "the limits")
+              f"the limits; the heuristic design's sup |Q(1 - LG)| on G: {float(cond.worst):.3f}")
         marks = sorted({0, 5, 10, K})
         print(f"  {'policy':58s} " + " ".join(f"{'rms@' + str(k):>9s}" for k in marks)
               + f" {'limits max':>11s} {'failed':>6s}")

@@ -13,6 +13,7 @@ from jaxilc._classic import LawState as LawState  # noqa: E402
 from jaxilc._classic import ModelFreeILC as ModelFreeILC  # noqa: E402
 from jaxilc._classic import ModelFreeState as ModelFreeState  # noqa: E402
 from jaxilc._classic import NormOptimalILC as NormOptimalILC  # noqa: E402
+from jaxilc._classic import frequency_condition as frequency_condition  # noqa: E402
 from jaxilc._classic import lifted_convergence as lifted_convergence  # noqa: E402
 from jaxilc._policy import SQPILC as SQPILC  # noqa: E402
 from jaxilc._policy import ILCState as ILCState  # noqa: E402

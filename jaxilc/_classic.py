@@ -264,6 +264,21 @@ class HeuristicILC(_Law):
     def next_input(self, u, e):
         return self.q_filter(u + self.learning(e))
 
+    def learning_response(self, omega: jax.Array) -> jax.Array:
+        r""":math:`L(e^{j\omega})` per axis, ``(F, m)`` complex, ``omega`` in rad/sample:
+        :math:`k_p z^\ell + k_d (z^\ell - z^{\ell-1}) / dt` at :math:`z = e^{j\omega}`."""
+        z = jnp.exp(1j * omega)[:, None]
+        kp, kd = (jnp.reshape(g, (1, -1)) for g in (self.kp, self.kd))
+        return (kp + kd * (1 - 1 / z) / self.problem.dt) * z**self.lead
+
+    def q_response(self, omega: jax.Array) -> jax.Array:
+        r""":math:`Q(e^{j\omega})`, ``(F,)`` real (zero phase): the Gaussian's
+        :math:`e^{-\omega^2 \sigma^2 / 2}`, ``σ`` in samples; 1 without a cutoff."""
+        if self.q_cutoff is None:
+            return jnp.ones_like(omega)
+        sigma = jnp.sqrt(jnp.log(2.0)) / (2 * jnp.pi * self.q_cutoff * self.problem.dt)
+        return jnp.exp(-0.5 * (omega * sigma) ** 2)
+
 
 class Convergence(NamedTuple):
     r"""How a policy iterates on an LTI plant :math:`y = G u + c` near ``u``:
@@ -401,3 +416,36 @@ class ModelFreeILC(Policy):
         step_norm = jnp.where(stepped, norm, state.last_norm)
         info = StepInfo(du, jnp.zeros_like(y), step_norm, jnp.ones(()), status, jnp.zeros((), jnp.int32))
         return new, info
+
+
+class FrequencyCondition(NamedTuple):
+    r"""``gain[f]`` :math:`= \bar\sigma\big(Q(e^{j\omega})(I - L(e^{j\omega}) G(e^{j\omega}))\big)`
+    at ``frequency_hz[f]``; ``worst`` its maximum: below 1, the trial-to-trial error map
+    contracts at every frequency (monotone convergence for long trials)."""
+
+    frequency_hz: jax.Array
+    gain: jax.Array
+    worst: jax.Array
+
+
+def frequency_condition(policy: HeuristicILC, G, n_frequencies: int = 512) -> FrequencyCondition:
+    r"""The frequency-domain form of :func:`lifted_convergence` for :class:`HeuristicILC`:
+    :math:`\sup_\omega \bar\sigma(Q(1 - L G)) < 1`, from the first block column of the
+    lifted plant ``G`` (its impulse response, read as time-invariant). For a lead of zero and
+    no Q filter the lifted map is a truncated Toeplitz operator of this symbol, so its
+    induced norm never exceeds ``worst``; a lead or the Q filter's edges add end effects."""
+    if not isinstance(policy, HeuristicILC):
+        raise ValueError(f"policy must be a HeuristicILC, got {type(policy).__name__}")
+    G = as_array(G, "G", ndim=2)
+    N, m = policy.problem.target.shape
+    if G.shape != (N * m, N * m):
+        raise ValueError(f"G has shape {G.shape} but the problem needs ({N * m}, {N * m})")
+    if isinstance(n_frequencies, bool) or not isinstance(n_frequencies, int) or n_frequencies < 2:
+        raise ValueError(f"n_frequencies must be an int >= 2, got {n_frequencies!r}")
+    H = G[:, :m].reshape(N, m, m)  # impulse response blocks H_i = G[i m:(i+1) m, :m]
+    omega = jnp.linspace(0.0, jnp.pi, n_frequencies)
+    Gw = jnp.einsum("fi,iab->fab", jnp.exp(-1j * omega[:, None] * jnp.arange(N)[None, :]), H)
+    Lw = policy.learning_response(omega)
+    M = policy.q_response(omega)[:, None, None] * (jnp.eye(m)[None] - Lw[:, :, None] * Gw)
+    gain = jnp.linalg.svd(M, compute_uv=False)[:, 0]
+    return FrequencyCondition(omega / (2 * jnp.pi * policy.problem.dt), gain, jnp.max(gain))

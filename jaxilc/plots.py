@@ -242,3 +242,22 @@ def rms_vs_c(path, c, at, *, title):
     _finish(ax, "step-size exponent c (η_k = η0 k^-c)", "rms error (µm)", log=True)
     ax.set_title(title)
     return _save(fig, path)
+
+
+def convergence_gain(path, frequency_hz, gains, *, title):
+    r"""The frequency-domain convergence condition, Bode-style: per label the gain
+    :math:`\bar\sigma(Q(1 - LG))` against frequency (log-log), with the line at 1 below which
+    the error contracts at that frequency (:func:`jaxilc.frequency_condition`).
+
+    ``frequency_hz``: ``(F,)``; ``gains``: label -> ``(F,)`` positive arrays.
+    """
+    f = _array("frequency_hz", frequency_hz, (None,))
+    items = [(label, _array(f"gains[{label!r}]", v, (f.size,))) for label, v in _curves("gains", gains)]
+    fig, (ax,) = _figure((7, 4.5))
+    keep = f > 0  # a log axis has no 0 Hz
+    for label, v in items:
+        ax.loglog(f[keep], v[keep], label=label)
+    ax.axhline(1.0, color="k", linewidth=0.8, linestyle="--")
+    _finish(ax, "frequency (Hz)", "|Q (1 - L G)|")
+    ax.set_title(title)
+    return _save(fig, path)

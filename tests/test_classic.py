@@ -235,3 +235,29 @@ def test_model_free_ilc_measures_the_gradient_and_equals_gradient_ilc_every_seco
     np.testing.assert_array_equal(free.input(kept), free.input(state))
     with pytest.raises(ValueError, match="probe must be positive"):
         jaxilc.ModelFreeILC(problem, gain=1.0, probe=0.0)
+
+
+def test_frequency_condition_is_the_symbol_and_bounds_the_lifted_norm(linear_system):
+    problem, _, _, _ = linear_system
+    n, dt = problem.n_samples, problem.dt
+    G = toeplitz_plant(n)
+    policy = jaxilc.HeuristicILC(problem, kp=0.8, kd=2e-3, lead=0)
+    cond = jaxilc.frequency_condition(policy, G, n_frequencies=256)
+    # decoupled axes: the gain is max over the axes of |1 - L(w) G_a(w)|, computed here by hand
+    w = 2 * np.pi * np.asarray(cond.frequency_hz) * dt
+    h = 0.4 * np.exp(-np.arange(n) / 2.0)
+    Gw = np.exp(-1j * np.outer(w, np.arange(n))) @ h
+    Lw = 0.8 + 2e-3 * (1 - np.exp(-1j * w)) / dt
+    want = np.max(np.abs(1 - Lw[:, None] * Gw[:, None] * np.array([1.0, 0.7])), axis=1)
+    np.testing.assert_allclose(cond.gain, want, rtol=1e-10)
+    # lead 0, no Q: the lifted map is a truncated Toeplitz operator of this symbol
+    lifted = jaxilc.lifted_convergence(policy, G)
+    assert float(lifted.norm) <= float(cond.worst) * (1 + 1e-9)
+    np.testing.assert_allclose(policy.q_response(jnp.asarray(w)), 1.0)
+    filtered = jaxilc.HeuristicILC(problem, kp=0.8, q_cutoff=20.0)
+    fc = 2 * np.pi * 20.0 * dt
+    assert float(filtered.q_response(jnp.asarray([fc]))[0]) == pytest.approx(1 / np.sqrt(2))
+    with pytest.raises(ValueError, match="must be a HeuristicILC"):
+        jaxilc.frequency_condition(jaxilc.GradientILC(problem, lambda u: u, gain=1.0), G)
+    with pytest.raises(ValueError, match="n_frequencies"):
+        jaxilc.frequency_condition(policy, G, n_frequencies=1)

@@ -71,10 +71,15 @@ def make_all(tmp_path):
                 title="rms vs c",
             ),
         ),
+        (
+            "bode.png",
+            lambda p: plots.convergence_gain(
+                p, np.linspace(0, 200, 64), {"design": np.linspace(0.2, 1.5, 64)}, title="condition"),
+        ),
     ]
 
 
-@pytest.mark.parametrize("index", range(5))
+@pytest.mark.parametrize("index", range(6))
 def test_writes_png_atomically_and_replaces(tmp_path, index):
     name, call = make_all(tmp_path)[index]
     path = tmp_path / name
