@@ -51,6 +51,18 @@ def as_array(
     return jnp.asarray(arr)
 
 
+def check_int(value, name: str, minimum: int = 1, below: int | None = None) -> int:
+    """``value`` as an ``int`` in ``[minimum, below)``; ``ValueError`` naming ``name`` if it is
+    not an integer (a bool is not) or out of range."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum or (
+        below is not None and value >= below
+    ):
+        want = "a positive integer" if minimum == 1 and below is None else f"an int >= {minimum}" + (
+            "" if below is None else f" and < {below}")
+        raise ValueError(f"{name} must be {want}, got {value!r}")
+    return int(value)
+
+
 def check_nonnegative(arr, name: str) -> None:
     if _known(arr) and bool(np.any(np.asarray(arr) < 0)):
         raise ValueError(f"{name} must be non-negative, got {np.asarray(arr)}")

@@ -26,7 +26,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from jaxilc._checks import as_array, check_nonnegative, check_positive, check_shape
+from jaxilc._checks import as_array, check_int, check_nonnegative, check_positive, check_shape
 from jaxilc._policy import Plant, Policy, StepInfo, check_jacobian, jacobian_at
 from jaxilc._problem import TrackingProblem
 from jaxilc._solver import Status
@@ -219,9 +219,7 @@ class HeuristicILC(_Law):
         self.problem = _check_problem(problem)
         m = problem.n_outputs
         self.kp, self.kd = (self._gain(g, name, m) for g, name in ((kp, "kp"), (kd, "kd")))
-        if isinstance(lead, bool) or not isinstance(lead, int) or not 0 <= lead < problem.n_samples:
-            raise ValueError(f"lead must be an int in [0, N) samples, got {lead!r}")
-        self.lead = lead
+        self.lead = check_int(lead, "lead", 0, problem.n_samples)
         self.q_cutoff = None
         if q_cutoff is not None:
             self.q_cutoff = as_array(q_cutoff, "q_cutoff", ndim=0)
@@ -440,8 +438,7 @@ def frequency_condition(policy: HeuristicILC, G, n_frequencies: int = 512) -> Fr
     N, m = policy.problem.target.shape
     if G.shape != (N * m, N * m):
         raise ValueError(f"G has shape {G.shape} but the problem needs ({N * m}, {N * m})")
-    if isinstance(n_frequencies, bool) or not isinstance(n_frequencies, int) or n_frequencies < 2:
-        raise ValueError(f"n_frequencies must be an int >= 2, got {n_frequencies!r}")
+    check_int(n_frequencies, "n_frequencies", 2)
     H = G[:, :m].reshape(N, m, m)  # impulse response blocks H_i = G[i m:(i+1) m, :m]
     omega = jnp.linspace(0.0, jnp.pi, n_frequencies)
     Gw = jnp.einsum("fi,iab->fab", jnp.exp(-1j * omega[:, None] * jnp.arange(N)[None, :]), H)

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxilc._checks import as_array, check_nonnegative, is_concrete
+from jaxilc._checks import as_array, check_int, check_nonnegative, is_concrete
 from jaxilc._policy import Plant, Policy, StepInfo
 from jaxilc._solver import Status
 
@@ -73,8 +73,7 @@ def check_run(policy, plant, u0, iterations, noise_std):
         raise ValueError(f"policy must be a jaxilc Policy (e.g. SQPILC), got {type(policy).__name__}")
     if not callable(plant):
         raise ValueError("plant must be a function u (N, m_u) -> y (N, m)")
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
-        raise ValueError(f"iterations must be a positive int, got {iterations!r}")
+    check_int(iterations, "iterations")
     u0 = policy.check_input(u0)
     out = jax.eval_shape(plant, u0)
     if out.shape != policy.problem.target.shape:

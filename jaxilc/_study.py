@@ -14,7 +14,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from jaxilc._checks import as_array
+from jaxilc._checks import as_array, check_int
 from jaxilc._policy import Plant, Policy
 from jaxilc._run import ILCResult, check_run, run_loop
 
@@ -77,8 +77,7 @@ def study(
     The study is one jitted, doubly vmapped run: a new policy, problem or set of values of
     the same shapes and structure reuses its compilation.
     """
-    if isinstance(realizations, bool) or not isinstance(realizations, int) or realizations < 1:
-        raise ValueError(f"realizations must be a positive int, got {realizations!r}")
+    check_int(realizations, "realizations")
     u0, noise_std, noisy = check_run(policy, plant, u0, iterations, noise_std)
     mask, values = None, None
     if over is not None:

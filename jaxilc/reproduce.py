@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxilc._checks import check_int
 from jaxilc._files import atomic_write
 from jaxilc._study import NOISE_STD
 
@@ -53,9 +54,7 @@ QUICK = Settings(realizations=2, iterations=20, c_grid=COMPARE_C)
 def check_settings(settings: Settings) -> Settings:
     """Refuse settings a run could not honour, before any work starts."""
     for name in ("realizations", "iterations"):
-        value = getattr(settings, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        check_int(getattr(settings, name), name)
     cs = (settings.c, *settings.c_grid, *COMPARE_C)
     if not all(0 < float(c) <= 1 for c in cs):
         raise ValueError(f"step-size exponents c must lie in (0, 1], got {settings.c_grid} and c={settings.c}")

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxilc import _linalg
+from jaxilc._checks import check_int
 from jaxilc._qp import QP, QPSolution
 from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
 from jaxilc._solver._active_set import Bands, Setup, WorkingSet, empty_working_set, setup, slots
@@ -115,11 +116,8 @@ class QPSolver:
         eps = self.tolerance
         if not (eps >= 0 and self.eps_rel >= 0 and eps + self.eps_rel > 0):
             raise ValueError("solver eps_abs/eps_rel must be non-negative and not both zero")
-        if self.max_active is not None and (
-            isinstance(self.max_active, bool) or not isinstance(self.max_active, int)
-            or self.max_active < 1
-        ):
-            raise ValueError(f"solver max_active must be a positive int, got {self.max_active!r}")
+        if self.max_active is not None:
+            check_int(self.max_active, "solver max_active")
         if isinstance(self.max_iter, bool) or int(self.max_iter) < 1:
             raise ValueError(f"solver max_iter must be a positive int, got {self.max_iter}")
 

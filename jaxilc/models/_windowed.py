@@ -23,7 +23,7 @@ import optax
 import tqdm
 from flax import nnx
 
-from jaxilc._checks import as_array
+from jaxilc._checks import as_array, check_int
 
 
 def history_windows(u: jax.Array, window: int) -> jax.Array:
@@ -51,9 +51,7 @@ class WindowedMLP(nnx.Module):
 
     def __init__(self, window: int, n_inputs: int = 2, n_outputs: int = 2, *, hidden=(64, 64),
                  input_scale: float = 1e-3, output_scale: float = 1e-4, rngs: nnx.Rngs):
-        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-            raise ValueError(f"window must be a positive int, got {window!r}")
-        self.window = window
+        self.window = check_int(window, "window")
         self.input_scale = input_scale
         self.output_scale = output_scale
         sizes = [(window - 1) * n_inputs + n_inputs, *hidden, n_outputs]

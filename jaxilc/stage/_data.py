@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxilc._checks import check_int
 from jaxilc.stage._simulator import DT, simulator
 
 WORKSPACE_HALF = 0.01  # m, the stage's usable half-width on each axis
@@ -25,8 +26,7 @@ def random_references(key, count: int, n: int = 314, *, a_max: float = 3.0, f_ma
     random amplitudes and phases, starting at rest (a half-cosine ramp over the first 0.1 s),
     scaled so that the largest acceleration :math:`|\\partial^2 u|` is a random fraction of
     ``a_max`` (in [0.2, 1]), placed anywhere inside 95 % of the workspace."""
-    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-        raise ValueError(f"count must be a positive int, got {count!r}")
+    check_int(count, "count")
     if not a_max > 0 or not f_max > 0:
         raise ValueError("a_max and f_max must be positive")
     k_f, k_a, k_p, k_s, k_c = jax.random.split(key, 5)

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxilc._checks import check_int
+
 INITIAL_INPUTS = ("constant_velocity", "time_optimal", "refined")
 REFINE_ITERATIONS = 15  #: full SQP steps of the offline refinement on NL1
 CONTOUR_TOLERANCE = 20e-6  #: the time-optimal planner's goal for LM's predicted contour error, m
@@ -48,8 +50,7 @@ def initial_input(kind: str, n: int = 314) -> jax.Array:
     """
     if kind not in INITIAL_INPUTS:
         raise ValueError(f"initial input kind must be one of {INITIAL_INPUTS}, got {kind!r}")
-    if isinstance(n, bool) or not isinstance(n, int) or n < 8:
-        raise ValueError(f"n must be an int >= 8, got {n!r}")
+    n = check_int(n, "n", 8)
     return _initial_input(kind, n)
 
 

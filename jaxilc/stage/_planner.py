@@ -55,6 +55,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from jaxilc._checks import check_int
+
 _RHO = 0.9  # internal limits are this fraction of the given ones
 _GRID = 20  # arc-length grid intervals per path segment
 _VERIFY_ROUNDS = 100
@@ -113,11 +115,6 @@ def _contour_error(y, path):
     return np.linalg.norm(rel - t[..., None] * d, axis=-1).min(1)
 
 
-def _positive_int(x, name):
-    if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1:
-        raise ValueError(f"{name} must be a positive int, got {x!r}")
-
-
 def _positive_number(x, name):
     try:
         ok = np.ndim(x) == 0 and np.isfinite(float(x)) and float(x) > 0
@@ -142,8 +139,8 @@ def time_optimal(path, model, *, n=None, dt=1 / 400, v_max=2.0, a_max=2.0, j_max
     if path.ndim != 2 or path.shape[1] != 2 or len(path) < 4 or not np.all(np.isfinite(path)):
         raise ValueError(f"path must be a finite (P, 2) array with P >= 4, got shape {path.shape}")
     n = len(path) if n is None else n
-    _positive_int(n, "n")
-    _positive_int(max_rounds, "max_rounds")
+    check_int(n, "n")
+    check_int(max_rounds, "max_rounds")
     for x, name in zip((dt, v_max, a_max, j_max, tolerance),
                        ("dt", "v_max", "a_max", "j_max", "tolerance")):
         _positive_number(x, name)

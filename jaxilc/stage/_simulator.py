@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxilc._checks import as_array
+from jaxilc._checks import as_array, check_int
 
 DT = 1 / 400  # sample time of the stage, s
 
@@ -72,8 +72,7 @@ def _checked(params: StageParams | None) -> StageParams:
     params = StageParams() if params is None else params
     if not isinstance(params, StageParams):
         raise ValueError(f"params must be a StageParams, got {type(params).__name__}")
-    if isinstance(params.substeps, bool) or not isinstance(params.substeps, int) or params.substeps < 1:
-        raise ValueError(f"params.substeps must be a positive int, got {params.substeps!r}")
+    check_int(params.substeps, "params.substeps")
     values = {}
     for name in StageParams._fields[:-1]:
         arr = np.asarray(as_array(getattr(params, name), f"params.{name}", ndim=1))

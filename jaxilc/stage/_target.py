@@ -5,6 +5,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from jaxilc._checks import check_int
+
 # Geometry in millimetres before scaling (x to the right, y up): a stem x in [0, 2],
 # y in [0, 10], and a shoulder that is a quarter ring about O with outer radius RO and
 # inner radius RI, ending in a short arm. Sharp corners where straight pieces meet.
@@ -58,8 +60,7 @@ def letter_r(n: int = 314) -> jnp.ndarray:
     At 400 Hz the default 314 samples take 0.785 s; the path is about 50 mm long, so the
     speed is about 0.065 m/s and its sharp corners ask for far more than 2 m/s².
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 8:
-        raise ValueError(f"n must be an int >= 8, got {n!r}")
+    n = check_int(n, "n", 8)
     pieces = _pieces()
     lengths = np.array([_length(p) for p in pieces])
     ends = np.cumsum(lengths)
