@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+import jaxilc.stage as stage
 from jaxilc import cli, reproduce
 
 PNG = b"\x89PNG"
@@ -70,9 +71,8 @@ def test_invalid_flags_are_refused_before_any_work(tmp_path, capsys, flags, mess
 def test_the_simulator_plays_the_machine_of_a_study():
     # what truth="stage" changes in a reproduction: the simulator is the plant of the studies
     import jaxilc
-    import jaxilc.stage as stage
 
-    truth = reproduce.machine("stage")
+    truth = stage.machine("stage")
     u0 = stage.initial_input("constant_velocity")
     np.testing.assert_array_equal(truth(u0), stage.simulator()(u0))
     policy = jaxilc.SQPILC(stage.problem(), stage.load_model("lm"), jacobian=stage.load_jacobian("lm"),
@@ -81,7 +81,7 @@ def test_the_simulator_plays_the_machine_of_a_study():
     assert np.all(res.result.status == jaxilc.Status.SOLVED)
     assert res.summary.median[0, -1] < 0.5 * res.summary.median[0, 0]
     with pytest.raises(ValueError, match="truth must be one of"):
-        reproduce.machine("nl3")
+        stage.machine("nl3")
 
 
 def test_findings_follow_the_figures():
@@ -91,12 +91,12 @@ def test_findings_follow_the_figures():
     finals = {"constant_velocity": 2.0e-5, "time_optimal": 3.0e-5, "refined": 2.1e-5}
     spreads = {"constant_velocity": (1.9e-5, 2.1e-5), "time_optimal": (2.9e-5, 3.1e-5), "refined": (2e-5, 2.2e-5)}
     grid = {"c": [0.1, 0.5, 1.0], "first": [1.0, 1.01, 3.0], "last": [1.5, 1.0, 2.0], "k_first": 10, "k_last": 50}
-    found = {f["finding"]: f["reproduced"] for f in reproduce._findings(curves, finals, spreads, grid)}
+    found = {f["finding"]: f["reproduced"] for f in stage.findings(curves, finals, spreads, grid)}
     assert list(found.values()) == [True, True, True, True, True]
     # the other way round: NL1 lower and faster, initialisations alike, mid c slow
     curves = {"LM": {"median": slow}, "NL1": {"median": fast}}
     finals = dict.fromkeys(finals, 2.0e-5)
     spreads = dict.fromkeys(spreads, (1.9e-5, 2.1e-5))
     grid = grid | {"first": [1.0, 2.0, 3.0], "last": [1.0, 1.0, 2.0]}
-    found = [f["reproduced"] for f in reproduce._findings(curves, finals, spreads, grid)]
+    found = [f["reproduced"] for f in stage.findings(curves, finals, spreads, grid)]
     assert found == [True, False, False, False, False]

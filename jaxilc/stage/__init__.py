@@ -1,5 +1,6 @@
 """The precision-motion-stage case study: simulator, letter-'r' target, the paper's problem,
-the trained models LM/NL1/NL2 and the three initial inputs.
+the trained models LM/NL1/NL2, the three initial inputs and the paper's study (settings,
+jobs, the rules that judge its findings; :mod:`jaxilc.reproduce` writes its files).
 
 >>> import jaxilc.stage as stage
 >>> truth, model = stage.load_model("nl2"), stage.load_model("lm")
@@ -15,6 +16,16 @@ from jaxilc.stage._models import load_mlp as load_mlp
 from jaxilc.stage._models import load_model as load_model
 from jaxilc.stage._models import sigma_table as sigma_table
 from jaxilc.stage._models import train_models as train_models
+from jaxilc.stage._paper import COMPARE_C as COMPARE_C
+from jaxilc.stage._paper import FULL as FULL
+from jaxilc.stage._paper import QUICK as QUICK
+from jaxilc.stage._paper import TRUTHS as TRUTHS
+from jaxilc.stage._paper import Settings as Settings
+from jaxilc.stage._paper import Studies as Studies
+from jaxilc.stage._paper import check_settings as check_settings
+from jaxilc.stage._paper import findings as findings
+from jaxilc.stage._paper import machine as machine
+from jaxilc.stage._paper import run_studies as run_studies
 from jaxilc.stage._simulator import DT as DT
 from jaxilc.stage._simulator import StageParams as StageParams
 from jaxilc.stage._simulator import simulator as simulator
