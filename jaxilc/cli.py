@@ -5,27 +5,6 @@ from __future__ import annotations
 import argparse
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
-
-
-def _nonnegative_float(text: str) -> float:
-    value = float(text)
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"must be a non-negative number, got {text}")
-    return value
-
-
-def _exponent(text: str) -> float:
-    value = float(text)
-    if not 0 < value <= 1:
-        raise argparse.ArgumentTypeError(f"must lie in (0, 1], got {text}")
-    return value
-
-
 def _add_reproduce(sub) -> None:
     from jaxilc.reproduce import FULL, QUICK, TRUTHS
 
@@ -39,17 +18,17 @@ def _add_reproduce(sub) -> None:
     p.add_argument("--quick", action="store_true",
                    help=f"small run ({QUICK.realizations} realizations, {QUICK.iterations} iterations, "
                    f"c grid {list(QUICK.c_grid)}; about 3 minutes on 2 cores)")
-    p.add_argument("--realizations", type=_positive_int, default=None,
+    p.add_argument("--realizations", type=int, default=None,
                    help=f"noise realizations per study (default {FULL.realizations}, --quick {QUICK.realizations})")
-    p.add_argument("--iterations", type=_positive_int, default=None,
+    p.add_argument("--iterations", type=int, default=None,
                    help=f"ILC iterations per run (default {FULL.iterations}, --quick {QUICK.iterations})")
     p.add_argument("--truth", choices=TRUTHS, default="nl2",
                    help="the machine: the NL2 model as in the paper (default) or the physics simulator 'stage'")
-    p.add_argument("--noise-std", type=_nonnegative_float, default=FULL.noise_std,
+    p.add_argument("--noise-std", type=float, default=FULL.noise_std,
                    help=f"measurement noise std per sample and axis, metres (default {FULL.noise_std:g})")
-    p.add_argument("--c", type=_exponent, default=FULL.c,
+    p.add_argument("--c", type=float, default=FULL.c,
                    help=f"step-size exponent of the comparison studies, eta_k = eta0 k^-c (default {FULL.c})")
-    p.add_argument("--c-grid", type=_exponent, nargs="+", default=None,
+    p.add_argument("--c-grid", type=float, nargs="+", default=None,
                    help=f"exponents of the rms-vs-c figure (default {' '.join(map(str, FULL.c_grid))}, "
                    f"--quick {' '.join(map(str, QUICK.c_grid))})")
     p.add_argument("--seed", type=int, default=FULL.seed, help=f"noise seed (default {FULL.seed})")
@@ -63,7 +42,8 @@ def _reproduce(args, parser) -> None:
 
     base = rep.QUICK if args.quick else rep.FULL
     settings = base._replace(
-        realizations=args.realizations or base.realizations, iterations=args.iterations or base.iterations,
+        realizations=base.realizations if args.realizations is None else args.realizations,
+        iterations=base.iterations if args.iterations is None else args.iterations,
         truth=args.truth, noise_std=args.noise_std, c=args.c, seed=args.seed,
         c_grid=tuple(args.c_grid) if args.c_grid else base.c_grid)
     try:
@@ -79,8 +59,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="jaxilc", description="SQP-based iterative learning control in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="a nonlinear 2-axis plant learning a figure-eight; prints rms per iteration")
-    demo.add_argument("--iterations", type=_positive_int, default=10, help="ILC iterations (default 10)")
-    demo.add_argument("--noise-std", type=_nonnegative_float, default=1e-6, help="measurement noise std in metres (default 1e-6)")
+    demo.add_argument("--iterations", type=int, default=10, help="ILC iterations (default 10)")
+    demo.add_argument("--noise-std", type=float, default=1e-6, help="measurement noise std in metres (default 1e-6)")
     demo.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     import jaxilc.stage.train as train_module
 
@@ -92,7 +72,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "demo":
         from jaxilc import demo as demo_module
 
-        demo_module.main(args.iterations, args.noise_std, args.seed)
+        try:
+            demo_module.main(args.iterations, args.noise_std, args.seed)
+        except ValueError as err:  # the arguments' checks, before any work
+            parser.error(str(err))
     elif args.command == "train":
         train_module.run(args)
     elif args.command == "sigma":

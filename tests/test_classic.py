@@ -9,15 +9,6 @@ import pytest
 import jaxilc
 
 
-def q_norms(res, problem):
-    """||e_k||_2 per trial of a result (Qa is a scalar times I here, so the Q-norm is a multiple)."""
-    return np.sqrt(problem.n_samples) * np.asarray(res.rms)
-
-
-def errors(res, plant, problem):
-    return np.stack([np.asarray(problem.target - plant(u)).ravel() for u in res.u])
-
-
 def test_norm_optimal_step_is_the_least_squares_minimiser(nonlinear_system):
     problem, plant, model = nonlinear_system
     s, r = 1e5, 3e5  # both of the order of F^T Q F (lambda_max 3e6), so each term counts
@@ -39,15 +30,17 @@ def test_norm_optimal_step_is_the_least_squares_minimiser(nonlinear_system):
 
 def test_norm_optimal_error_recursion_and_monotone_decrease(linear_system):
     problem, plant, G, _ = linear_system
-    s = 1e5  # a contraction of a few per trial: smaller s lands at round-off in one step
-    policy = jaxilc.NormOptimalILC(problem, plant, input_change_weight=s, jacobian=G)
-    res = jaxilc.run(policy, plant, problem.target, 5)
-    e = errors(res, plant, problem)
+    weights = np.array([1e5, 4e5])  # a contraction of a few per trial: small s lands at round-off at once
+    policy = jaxilc.NormOptimalILC(problem, plant, input_change_weight=weights[0], jacobian=G)
+    swept = jaxilc.study(policy, plant, problem.target, iterations=5, realizations=1, noise_std=0.0,
+                         over=(lambda p: p.input_change_weight, weights))
     Q = float(problem.Qa[0, 0]) * np.eye(G.shape[0])
-    step = np.linalg.inv(np.eye(G.shape[0]) + G @ G.T @ Q / s)
-    for k in range(5):
-        np.testing.assert_allclose(e[k + 1], step @ e[k], rtol=1e-7, atol=1e-12 * np.abs(e[k]).max())
-    assert np.all(np.diff(q_norms(res, problem)) < 0)
+    for i, s in enumerate(weights):
+        e = np.stack([np.asarray(problem.target - plant(u)).ravel() for u in swept.result.u[i, 0]])
+        step = np.linalg.inv(np.eye(G.shape[0]) + G @ G.T @ Q / s)
+        for k in range(5):
+            np.testing.assert_allclose(e[k + 1], step @ e[k], rtol=1e-7, atol=1e-12 * np.abs(e[k]).max())
+        assert np.all(np.diff(swept.result.rms[i, 0]) < 0)
 
 
 def test_gradient_ilc_converges_below_two_over_lambda_max_and_diverges_above(linear_system):

@@ -55,8 +55,8 @@ def test_existing_results_are_not_overwritten_without_force(quick_run, capsys):
     [
         (["--realizations=-3"], "positive integer"),
         (["--iterations", "0"], "positive integer"),
-        (["--c", "1.5"], "(0, 1]"),
-        (["--c-grid", "0.2", "0"], "(0, 1]"),
+        (["--c=-0.5"], "c must be non-negative"),
+        (["--c-grid", "0.2", "-1"], "c must be non-negative"),
         (["--truth", "nl3"], "invalid choice"),
         (["--noise-std=-1e-6"], "non-negative"),
     ],

@@ -14,7 +14,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from jaxilc._checks import check_int
+from jaxilc._checks import as_array, check_int, check_nonnegative
 from jaxilc._study import NOISE_STD
 
 TRUTHS = ("nl2", "stage")
@@ -41,18 +41,20 @@ QUICK = Settings(realizations=2, iterations=20, c_grid=COMPARE_C)
 
 def check_settings(settings: Settings) -> Settings:
     """Refuse settings a run could not honour, before any work starts."""
+    from jaxilc._schedules import power_decay
+
     for name in ("realizations", "iterations"):
         check_int(getattr(settings, name), name)
-    cs = (settings.c, *settings.c_grid, *COMPARE_C)
-    if not all(0 < float(c) <= 1 for c in cs):
-        raise ValueError(f"step-size exponents c must lie in (0, 1], got {settings.c_grid} and c={settings.c}")
-    if settings.truth not in TRUTHS:
-        raise ValueError(f"truth must be one of {TRUTHS}, got {settings.truth!r}")
-    if not settings.noise_std >= 0:
-        raise ValueError(f"noise_std must be non-negative, got {settings.noise_std}")
-    if not settings.eta0 > 0:
-        raise ValueError(f"eta0 must be positive, got {settings.eta0}")
+    for c in (settings.c, *settings.c_grid):
+        power_decay(settings.eta0, c)  # the schedule's own rules: eta0 > 0, c >= 0
+    check_nonnegative(as_array(settings.noise_std, "noise_std", ndim=0), "noise_std")
+    _check_truth(settings.truth)
     return settings
+
+
+def _check_truth(truth: str) -> None:
+    if truth not in TRUTHS:
+        raise ValueError(f"truth must be one of {TRUTHS}, got {truth!r}")
 
 
 def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: dict) -> list:
@@ -111,8 +113,7 @@ def machine(truth: str):
     physics simulator)."""
     import jaxilc.stage as stage
 
-    if truth not in TRUTHS:
-        raise ValueError(f"truth must be one of {TRUTHS}, got {truth!r}")
+    _check_truth(truth)
     return stage.load_model("nl2") if truth == "nl2" else stage.simulator()
 
 
