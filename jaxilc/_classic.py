@@ -27,7 +27,16 @@ import jax
 import jax.numpy as jnp
 
 from jaxilc._checks import as_array, check_int, check_nonnegative, check_positive, check_shape
-from jaxilc._policy import Plant, Policy, StepInfo, check_jacobian, jacobian_at
+from jaxilc._policy import (
+    Plant,
+    Policy,
+    StepInfo,
+    check_jacobian,
+    check_model,
+    check_problem,
+    check_tol,
+    jacobian_at,
+)
 from jaxilc._problem import TrackingProblem
 from jaxilc._solver import Status
 
@@ -41,16 +50,10 @@ class LawState(NamedTuple):
     k: jax.Array
 
 
-def _check_problem(problem) -> TrackingProblem:
-    if not isinstance(problem, TrackingProblem):
-        raise ValueError(f"problem must be a TrackingProblem, got {type(problem).__name__}")
-    return problem
-
-
-def _check_tol(tol) -> jax.Array:
-    tol = as_array(tol, "tol", ndim=0)
-    check_nonnegative(tol, "tol")
-    return tol
+def _check_square(u, policy: Policy, name: str, law: str) -> jax.Array:
+    u = Policy.check_input(policy, u, name)
+    check_shape(u.shape, policy.problem.target.shape, name, f"{law} (as many inputs as outputs)")
+    return u
 
 
 class _Law(Policy):
@@ -58,9 +61,7 @@ class _Law(Policy):
 
     def init(self, u0, y0) -> LawState:
         """State before the first step: ``u = u0``, ``p = y0``."""
-        u0 = self.check_input(u0)
-        y0 = as_array(y0, "y0", ndim=2)
-        check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
+        u0, y0 = self.check_start(u0, y0)
         return LawState(u0, y0, jnp.zeros((), jnp.int32))
 
     def next_input(self, u: jax.Array, e: jax.Array) -> jax.Array:
@@ -92,12 +93,6 @@ class _ModelLaw(_Law):
         return u
 
 
-def _check_model(model) -> Plant:
-    if not callable(model):
-        raise ValueError("model must be a function u (N, m_u) -> y (N, m)")
-    return model
-
-
 class GradientILC(_ModelLaw):
     r"""Gradient ILC: :math:`u_{k+1} = u_k + \beta\, F(u_k)^\top Q\, e_k`, the steepest
     descent of :math:`\tfrac12\|e\|_Q^2` through the model.
@@ -120,12 +115,12 @@ class GradientILC(_ModelLaw):
     jacobian: object
 
     def __init__(self, problem: TrackingProblem, model: Plant, *, gain, jacobian=None, tol=0.0):
-        self.problem = _check_problem(problem)
-        self.model = _check_model(model)
+        self.problem = check_problem(problem)
+        self.model = check_model(model)
         self.gain = as_array(gain, "gain", ndim=0)
         check_positive(self.gain, "gain")
         self.jacobian = None if jacobian is None else check_jacobian(jacobian, problem)
-        self.tol = _check_tol(tol)
+        self.tol = check_tol(tol)
 
     def next_input(self, u, e):
         v = self._weighted_error(e)
@@ -165,14 +160,14 @@ class NormOptimalILC(_ModelLaw):
 
     def __init__(self, problem: TrackingProblem, model: Plant, *, input_change_weight, input_weight=0.0,
                  jacobian="fwd", tol=0.0):
-        self.problem = _check_problem(problem)
-        self.model = _check_model(model)
+        self.problem = check_problem(problem)
+        self.model = check_model(model)
         self.input_change_weight = as_array(input_change_weight, "input_change_weight", ndim=0)
         check_positive(self.input_change_weight, "input_change_weight")
         self.input_weight = as_array(input_weight, "input_weight", ndim=0)
         check_nonnegative(self.input_weight, "input_weight")
         self.jacobian = check_jacobian(jacobian, problem)
-        self.tol = _check_tol(tol)
+        self.tol = check_tol(tol)
 
     def next_input(self, u, e):
         F = jacobian_at(self.model, self.jacobian, u)
@@ -216,7 +211,7 @@ class HeuristicILC(_Law):
     lead: int = eqx.field(static=True)
 
     def __init__(self, problem: TrackingProblem, *, kp, kd=0.0, lead: int = 1, q_cutoff=None, tol=0.0):
-        self.problem = _check_problem(problem)
+        self.problem = check_problem(problem)
         m = problem.n_outputs
         self.kp, self.kd = (self._gain(g, name, m) for g, name in ((kp, "kp"), (kd, "kd")))
         self.lead = check_int(lead, "lead", 0, problem.n_samples)
@@ -224,7 +219,7 @@ class HeuristicILC(_Law):
         if q_cutoff is not None:
             self.q_cutoff = as_array(q_cutoff, "q_cutoff", ndim=0)
             check_positive(self.q_cutoff, "q_cutoff")
-        self.tol = _check_tol(tol)
+        self.tol = check_tol(tol)
 
     @staticmethod
     def _gain(g, name, m):
@@ -234,9 +229,7 @@ class HeuristicILC(_Law):
         return g
 
     def check_input(self, u, name: str = "u0") -> jax.Array:
-        u = super().check_input(u, name)
-        check_shape(u.shape, self.problem.target.shape, name, "a heuristic law (as many inputs as outputs)")
-        return u
+        return _check_square(u, self, name, "a heuristic law")
 
     def learning(self, e: jax.Array) -> jax.Array:
         r""":math:`\mathcal L e`, ``(N, m)``."""
@@ -359,24 +352,20 @@ class ModelFreeILC(Policy):
     probe: jax.Array
 
     def __init__(self, problem: TrackingProblem, *, gain, probe, tol=0.0):
-        self.problem = _check_problem(problem)
+        self.problem = check_problem(problem)
         self.gain = as_array(gain, "gain", ndim=0)
         check_positive(self.gain, "gain")
         self.probe = as_array(probe, "probe", ndim=0)
         check_positive(self.probe, "probe")
-        self.tol = _check_tol(tol)
+        self.tol = check_tol(tol)
 
     def check_input(self, u, name: str = "u0") -> jax.Array:
-        u = super().check_input(u, name)
-        check_shape(u.shape, self.problem.target.shape, name, "a model-free law (as many inputs as outputs)")
-        return u
+        return _check_square(u, self, name, "a model-free law")
 
     def init(self, u0, y0) -> ModelFreeState:
         """State before the first step; the first ``update``, with ``y0`` again (as for every
         policy), sets the first probe."""
-        u0 = self.check_input(u0)
-        y0 = as_array(y0, "y0", ndim=2)
-        check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
+        u0, y0 = self.check_start(u0, y0)
         none_yet = jnp.full((), jnp.inf)  # no gradient step yet: never below tol
         return ModelFreeState(u0, y0, jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.zeros_like(u0),
                               jnp.ones(()), none_yet)

@@ -134,6 +134,24 @@ def psd_clip(M: jax.Array) -> jax.Array:
     return (V * jnp.maximum(w, 0.0)[None, :]) @ V.T
 
 
+def check_problem(problem) -> TrackingProblem:
+    if not isinstance(problem, TrackingProblem):
+        raise ValueError(f"problem must be a TrackingProblem, got {type(problem).__name__}")
+    return problem
+
+
+def check_model(model) -> Plant:
+    if not callable(model):
+        raise ValueError("model must be a function u (N, m_u) -> y (N, m)")
+    return model
+
+
+def check_tol(tol) -> jax.Array:
+    tol = as_array(tol, "tol", ndim=0)
+    check_nonnegative(tol, "tol")
+    return tol
+
+
 class Policy(eqx.Module):
     r"""What every ILC policy offers :func:`jaxilc.run` and :func:`jaxilc.study`.
 
@@ -180,6 +198,13 @@ class Policy(eqx.Module):
         if m_u is not None and u.shape[1] != m_u:
             raise ValueError(f"{name} has {u.shape[1]} axes but Ra/limits are given for {m_u}")
         return u
+
+    def check_start(self, u0, y0) -> tuple[jax.Array, jax.Array]:
+        """``(u0, y0)`` for :meth:`init`, checked against the problem."""
+        u0 = self.check_input(u0)
+        y0 = as_array(y0, "y0", ndim=2)
+        check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
+        return u0, y0
 
     def step(self, state, y):
         """One update from measurement ``y`` of ``input(state)`` (jitted)."""
@@ -258,10 +283,8 @@ class SQPILC(Policy):
         jacobian="fwd",
         constant_jacobian: bool = False,
     ):
-        if not isinstance(problem, TrackingProblem):
-            raise ValueError(f"problem must be a TrackingProblem, got {type(problem).__name__}")
-        if not callable(model):
-            raise ValueError("model must be a function u (N, m_u) -> y (N, m)")
+        check_problem(problem)
+        check_model(model)
         if hessian not in ("zero", "exact"):
             raise ValueError(f"hessian must be 'zero' or 'exact', got {hessian!r}")
         if formulation not in ("condensed", "full"):
@@ -284,15 +307,13 @@ class SQPILC(Policy):
                 "form's diag(R, Q) is singular: use formulation='condensed' or a host backend "
                 "such as 'proxsuite'"
             )
-        tol = as_array(tol, "tol", ndim=0)
-        check_nonnegative(tol, "tol")
         self.problem = problem
         self.model = model
         self.step_size = as_schedule(power_decay(1.0, 0.5) if step_size is None else step_size)
         self.hessian = hessian
         self.formulation = formulation
         self.solver = solver
-        self.tol = tol
+        self.tol = check_tol(tol)
         self.jacobian = jacobian
         self.constant_jacobian = constant_jacobian
 
@@ -312,9 +333,7 @@ class SQPILC(Policy):
     # -- policy ----------------------------------------------------------------------------
     def init(self, u0, y0) -> ILCState:
         """State before the first step: ``u = u0``, ``p = y0`` (the first measurement)."""
-        u0 = self.check_input(u0)
-        y0 = as_array(y0, "y0", ndim=2)
-        check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
+        u0, y0 = self.check_start(u0, y0)
         kept = self._keep(u0) if self.constant_jacobian else None
         n_rows = self._n_rows(u0.shape[1])
         working_set = None
