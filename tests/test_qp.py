@@ -135,15 +135,22 @@ def test_infeasible_qp_is_reported():
         assert int(status) != jaxilc.Status.SOLVED
 
 
-@pytest.mark.parametrize("backend", ["active_set", "proxsuite"])
-def test_qp_vjp_matches_finite_differences(backend):
-    """Implicit differentiation of the KKT system, with active rows and an active box."""
+@pytest.mark.parametrize("backend,equality,definite", [
+    ("active_set", True, True), ("active_set", False, True), ("active_set", False, False),
+    ("proxsuite", True, True)])
+def test_qp_vjp_matches_finite_differences(backend, equality, definite):
+    """Implicit differentiation of the KKT system, with active rows and an active box: the
+    whole KKT system (with an equality), its Schur complement on P (none, P ≻ 0) and the
+    fall-back to the whole system (P singular along a direction an active bound holds)."""
     rng = np.random.default_rng(3)
     n = 6
     M = rng.standard_normal((n, n))
+    P = M @ M.T + np.eye(n)
+    if not definite:
+        P[0, :] = P[:, 0] = 0.0
     base = dict(
-        P=jnp.asarray(M @ M.T + np.eye(n)), q=jnp.asarray(rng.standard_normal(n)),
-        A=jnp.asarray(rng.standard_normal((1, n))), b=jnp.array([0.3]),
+        P=jnp.asarray(P), q=jnp.asarray(rng.standard_normal(n)).at[0].set(-3.0 if not definite else 0.1),
+        A=jnp.asarray(rng.standard_normal((1 if equality else 0, n))), b=jnp.array([0.3] if equality else []),
         C=jnp.asarray(rng.standard_normal((3, n))), l=jnp.full(3, -0.2), u=jnp.full(3, 0.2),
         lb=jnp.full(n, -0.5), ub=jnp.full(n, 0.25),
     )
@@ -152,13 +159,14 @@ def test_qp_vjp_matches_finite_differences(backend):
 
     @jax.jit
     def loss(theta):
-        qp = jaxilc.QP(**{**base, "q": base["q"] + theta[:n], "b": base["b"] + theta[n:n + 1],
+        qp = jaxilc.QP(**{**base, "q": base["q"] + theta[:n], "b": base["b"] + theta[n:n + base["b"].size],
                           "u": base["u"] + theta[n + 1:n + 4], "P": base["P"] * (1 + theta[-1])})
         sol, _, _ = jaxilc.solve_qp(qp, solver)
         return jnp.vdot(weights, sol.x) + 0.1 * jnp.sum(sol.y)
 
     theta = jnp.zeros(n + 5)
-    sol, _, _ = jaxilc.solve_qp(jaxilc.QP(**base), solver)
+    sol, status, _ = jaxilc.solve_qp(jaxilc.QP(**base), solver)
+    assert int(status) == jaxilc.Status.SOLVED
     assert np.sum(np.abs(np.asarray(jnp.concatenate([sol.z, sol.z_box]))) > 1e-8) >= 2
     grad = jax.grad(loss)(theta)
     h = 1e-6
