@@ -30,6 +30,7 @@ from jaxilc._qp import unscale_solution as unscale_solution  # noqa: E402
 from jaxilc._run import ILCResult as ILCResult  # noqa: E402
 from jaxilc._run import run as run  # noqa: E402
 from jaxilc._schedules import constant as constant  # noqa: E402
+from jaxilc._schedules import per_iteration as per_iteration  # noqa: E402
 from jaxilc._schedules import power_decay as power_decay  # noqa: E402
 from jaxilc._solver import QPSolver as QPSolver  # noqa: E402
 from jaxilc._solver import Status as Status  # noqa: E402
@@ -39,5 +40,9 @@ from jaxilc._study import RMSSummary as RMSSummary  # noqa: E402
 from jaxilc._study import StudyResult as StudyResult  # noqa: E402
 from jaxilc._study import study as study  # noqa: E402
 from jaxilc._study import summarize as summarize  # noqa: E402
+from jaxilc._tune import Evaluation as Evaluation  # noqa: E402
+from jaxilc._tune import TuneResult as TuneResult  # noqa: E402
+from jaxilc._tune import TuningObjective as TuningObjective  # noqa: E402
+from jaxilc._tune import tune as tune  # noqa: E402
 
 __version__ = "0.1.0"

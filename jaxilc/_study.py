@@ -88,24 +88,32 @@ def study(
     return StudyResult(values, result, summarize(result.rms))
 
 
+def pick_leaves(policy: Policy, where, name: str) -> tuple[tuple, bool]:
+    """The numeric leaves ``where(policy)`` picks, as a tuple, and whether it picked a tuple;
+    ``ValueError`` naming ``name`` otherwise."""
+    try:
+        picked = where(policy)
+    except Exception as err:
+        raise ValueError(f"{name}: where(policy) failed: {err}") from err
+    several = isinstance(picked, tuple)
+    picked = picked if several else (picked,)
+    for i, leaf in enumerate(picked):
+        if not eqx.is_array(leaf):
+            raise ValueError(f"{name}: where(policy) must pick numeric leaves, got {type(leaf).__name__} (leaf {i})")
+    return picked, several
+
+
 def _sweep(policy: Policy, over):
     """``(policy with the values in place, a bool pytree marking them, values)``."""
     if not (isinstance(over, tuple) and len(over) == 2 and callable(over[0])):
         raise ValueError("over must be a pair (where, values): where(policy) picks the swept leaves")
     where, values = over
-    try:
-        picked = where(policy)
-    except Exception as err:
-        raise ValueError(f"over: where(policy) failed: {err}") from err
-    several = isinstance(picked, tuple)
-    picked = picked if several else (picked,)
+    picked, several = pick_leaves(policy, where, "over")
     values = tuple(values) if several else (values,)
     if len(values) != len(picked):
         raise ValueError(f"over: where picks {len(picked)} leaves but {len(values)} arrays of values are given")
     arrays = []
-    for i, (leaf, v) in enumerate(zip(picked, values)):
-        if not eqx.is_array(leaf):
-            raise ValueError(f"over: where(policy) must pick numeric leaves, got {type(leaf).__name__} (leaf {i})")
+    for leaf, v in zip(picked, values):
         v = as_array(v, "over values")
         if v.ndim != leaf.ndim + 1 or v.shape[1:] != leaf.shape:
             raise ValueError(f"over: values for a leaf of shape {leaf.shape} need shape (P, *{leaf.shape}), "
@@ -115,10 +123,17 @@ def _sweep(policy: Policy, over):
     if len(sizes) != 1 or 0 in sizes:
         raise ValueError(f"over: every array of values needs the same positive leading size, got {sorted(sizes)}")
     replace = tuple(arrays) if several else arrays[0]
-    marked = tuple(True for _ in arrays) if several else True
     swept = eqx.tree_at(where, policy, replace)
-    mask = eqx.tree_at(where, jax.tree.map(lambda _: False, policy), marked)
+    mask = mark_leaves(policy, where, several, len(arrays))
     return swept, mask, (tuple(np.asarray(v) for v in arrays) if several else np.asarray(arrays[0]))
+
+
+def mark_leaves(policy: Policy, where, several: bool, n: int, value=True, other=False):
+    """``policy``'s pytree with ``other`` at every leaf and ``value`` at those ``where`` picks
+    (``value`` may be a function of the picked leaf's position ``0 … n-1``)."""
+    at = value if callable(value) else (lambda _: value)
+    marks = tuple(at(i) for i in range(n)) if several else at(0)
+    return eqx.tree_at(where, jax.tree.map(lambda _: other, policy), marks)
 
 
 @eqx.filter_jit
