@@ -55,6 +55,56 @@ def _reproduce(args, parser) -> None:
     print(f"figures and results.json in {args.out}")
 
 
+def _add_tune(sub) -> None:
+    from jaxilc.stage import TUNED, TuneSettings
+
+    d = TuneSettings()
+    p = sub.add_parser(
+        "tune",
+        help="tune SQP-ILC on the letter by gradient through the loop; compare with the paper's c and a grid",
+        description="Tune SQP-ILC's step-size schedule or weights on the letter (NL2 as the machine, LM "
+        "derivatives, time-optimal start) for the mean rms after --iterations, by gradient through the "
+        "vmapped learning loop; spend the same experiments on a grid of c; compare all with the paper's "
+        "c = 0.5 on held-out noise. Writes tune_history.png, tune_compare.png and tune.json to --out.",
+    )
+    p.add_argument("--out", required=True, help="folder for the figures and tune.json")
+    p.add_argument("--tuned", choices=TUNED, default=d.tuned,
+                   help=f"what to tune: eta0 and c, a free eta_1..eta_K, or Qa and Ra (default {d.tuned})")
+    p.add_argument("--iterations", type=int, default=d.iterations, help=f"ILC iterations K (default {d.iterations})")
+    p.add_argument("--steps", type=int, default=d.steps, help=f"tuning steps; also the grid's size (default {d.steps})")
+    p.add_argument("--learning-rate", type=float, default=d.learning_rate,
+                   help=f"Adam's learning rate on the free coordinates (default {d.learning_rate})")
+    p.add_argument("--realizations", type=int, default=d.realizations,
+                   help=f"training noise realizations per step (default {d.realizations})")
+    p.add_argument("--held-out", type=int, default=d.held_out,
+                   help=f"held-out noise realizations (default {d.held_out})")
+    p.add_argument("--noise-std", type=float, default=d.noise_std,
+                   help=f"measurement noise std per sample and axis, metres (default {d.noise_std:g})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"training noise seed (default {d.seed})")
+    p.add_argument("--held-out-seed", type=int, default=d.held_out_seed,
+                   help=f"held-out noise seed (default {d.held_out_seed})")
+    p.add_argument("--force", action="store_true", help="overwrite a report already in --out")
+
+
+def _tune(args, parser) -> None:
+    from pathlib import Path
+
+    from jaxilc import tune_letter
+    from jaxilc.stage import TuneSettings, check_tune_settings
+
+    settings = TuneSettings(tuned=args.tuned, iterations=args.iterations, steps=args.steps,
+                            learning_rate=args.learning_rate, realizations=args.realizations,
+                            held_out=args.held_out, noise_std=args.noise_std, seed=args.seed,
+                            held_out_seed=args.held_out_seed)
+    try:
+        check_tune_settings(settings)
+        tune_letter.check_out(Path(args.out), args.force)
+    except (ValueError, FileExistsError) as err:
+        parser.error(str(err))
+    tune_letter.print_summary(tune_letter.report(args.out, settings, force=args.force))
+    print(f"figures and tune.json in {args.out}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="jaxilc", description="SQP-based iterative learning control in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -68,6 +118,7 @@ def main(argv: list[str] | None = None) -> None:
     train_module.add_arguments(train)
     sub.add_parser("sigma", help="print the prediction-error table of LM, NL1, NL2 against the stage simulator")
     _add_reproduce(sub)
+    _add_tune(sub)
     args = parser.parse_args(argv)
     if args.command == "demo":
         from jaxilc import demo as demo_module
@@ -84,6 +135,8 @@ def main(argv: list[str] | None = None) -> None:
         train_module.print_sigma_table(sigma_table())
     elif args.command == "reproduce":
         _reproduce(args, parser)
+    elif args.command == "tune":
+        _tune(args, parser)
 
 
 if __name__ == "__main__":

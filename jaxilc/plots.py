@@ -261,3 +261,24 @@ def convergence_gain(path, frequency_hz, gains, *, title):
     _finish(ax, "frequency (Hz)", "|Q (1 - L G)|")
     ax.set_title(title)
     return _save(fig, path)
+
+
+def tuning_history(path, train, held_out, *, references=None, title, ylabel="objective (µm)"):
+    """The tuning objective per step (:func:`jaxilc.tune`): on the training realizations
+    and on the held-out ones, in metres (plotted in µm), with optional horizontal
+    ``references`` (label -> value in metres, e.g. the held-out objective of a baseline)."""
+    train = _array("train", train, (None,), finite=False)
+    held_out = _array("held_out", held_out, train.shape, finite=False)
+    refs = [(label, float(_array(f"references[{label!r}]", v, ()))) for label, v in (references or {}).items()]
+    fig, (ax,) = _figure((7, 4.5))
+    steps = np.arange(train.size)
+    ax.plot(steps, _um(train), marker="o", markersize=3, label="training realizations")
+    ax.plot(steps, _um(held_out), marker="s", markersize=3, label="held-out realizations")
+    for (label, value), style in zip(refs, ("--", ":", "-.")):
+        ax.axhline(_um(value), color="k", linestyle=style, linewidth=1.0, label=label)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    _finish(ax, "tuning step", ylabel)
+    ax.set_title(title)
+    return _save(fig, path)
