@@ -56,6 +56,7 @@ def _reproduce(args, parser) -> None:
 
 
 def _add_tune(sub) -> None:
+    from jaxilc._tune import MEASURES
     from jaxilc.stage import TUNED, TuneSettings
 
     d = TuneSettings()
@@ -63,13 +64,17 @@ def _add_tune(sub) -> None:
         "tune",
         help="tune SQP-ILC on the letter by gradient through the loop; compare with the paper's c and a grid",
         description="Tune SQP-ILC's step-size schedule or weights on the letter (NL2 as the machine, LM "
-        "derivatives, time-optimal start) for the mean rms after --iterations, by gradient through the "
+        "derivatives, time-optimal start) for the mean rms after --iterations (or its mean over the "
+        "iterations), by gradient through the "
         "vmapped learning loop; spend the same experiments on a grid of c; compare all with the paper's "
         "c = 0.5 on held-out noise. Writes tune_history.png, tune_compare.png and tune.json to --out.",
     )
     p.add_argument("--out", required=True, help="folder for the figures and tune.json")
     p.add_argument("--tuned", choices=TUNED, default=d.tuned,
                    help=f"what to tune: eta0 and c, a free eta_1..eta_K, or Qa and Ra (default {d.tuned})")
+    p.add_argument("--measure", choices=MEASURES, default=d.measure,
+                   help="what to minimise: the rms after --iterations ('final', default) or its mean over "
+                   "iterations 1..K ('area': fast early descent)")
     p.add_argument("--iterations", type=int, default=d.iterations, help=f"ILC iterations K (default {d.iterations})")
     p.add_argument("--steps", type=int, default=d.steps, help=f"tuning steps; also the grid's size (default {d.steps})")
     p.add_argument("--learning-rate", type=float, default=d.learning_rate,
@@ -92,7 +97,7 @@ def _tune(args, parser) -> None:
     from jaxilc import tune_letter
     from jaxilc.stage import TuneSettings, check_tune_settings
 
-    settings = TuneSettings(tuned=args.tuned, iterations=args.iterations, steps=args.steps,
+    settings = TuneSettings(tuned=args.tuned, measure=args.measure, iterations=args.iterations, steps=args.steps,
                             learning_rate=args.learning_rate, realizations=args.realizations,
                             held_out=args.held_out, noise_std=args.noise_std, seed=args.seed,
                             held_out_seed=args.held_out_seed)

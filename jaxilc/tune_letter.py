@@ -51,8 +51,8 @@ def report(out, settings, *, force: bool = False, progress: bool = True) -> dict
     K = settings.iterations
     plots.tuning_history(
         out / FILES[0], results["train"], results["held_out"],
-        references={f"held-out, {label}": v["final_mean"] for label, v in judged.items() if "tuned" not in label},
-        ylabel=f"mean rms after {K} iterations (µm)",
+        references={f"held-out, {label}": v["mean"] for label, v in judged.items() if "tuned" not in label},
+        ylabel=_what(settings.measure, K) + " (µm)",
         title=f"tuning {settings.tuned} (NL2 machine, LM derivatives, {settings.realizations} training realizations)")
     plots.error_vs_iteration(out / FILES[1], {label: {k: v[k] for k in ("median", "lo", "hi")} for label, v in judged.items()},
                              title=f"{settings.held_out} held-out realizations, noise {settings.noise_std * 1e6:g} µm")
@@ -61,13 +61,17 @@ def report(out, settings, *, force: bool = False, progress: bool = True) -> dict
     return results
 
 
+def _what(measure: str, iterations: int) -> str:
+    return f"mean rms after {iterations} iterations" if measure == "final" else \
+        f"mean over iterations 1-{iterations} of the rms"
+
+
 def print_summary(results: dict) -> None:
     """The table a user reads at the end of a run."""
     s = results["settings"]
-    print(f"\nmean rms after {s['iterations']} iterations on {s['held_out']} held-out realizations "
-          f"(± standard error):")
+    print(f"\n{_what(s['measure'], s['iterations'])} on {s['held_out']} held-out realizations (± standard error):")
     for label, v in results["held_out_comparison"].items():
-        print(f"  {label:40s} {v['final_mean'] * 1e6:9.3f} ± {v['final_sem'] * 1e6:.3f} um")
+        print(f"  {label:40s} {v['mean'] * 1e6:9.3f} ± {v['sem'] * 1e6:.3f} um")
     print(f"tuned values: {[np.round(p[-1], 6).tolist() for p in results['tuned_params']]}")
     print(f"experiments: tuning {results['experiments']['tuning']}, grid {results['experiments']['grid']}; "
           f"tuning {results['tune_seconds']:.0f} s (median step {np.median(results['step_seconds']):.2f} s), "

@@ -62,7 +62,7 @@ def test_gradient_of_a_per_iteration_schedule_area_and_quantile(nonlinear_system
 
 
 def test_gradient_of_a_learning_gain_with_the_limit_penalty(linear_system):
-    problem, plant, G, _ = linear_system
+    problem, plant, _, _ = linear_system
     policy = jaxilc.GradientILC(problem, plant, gain=2e-7)
     u0 = jnp.zeros_like(problem.target)
     objective = jaxilc.TuningObjective(policy, plant, u0, iterations=4, realizations=2, noise_std=1e-5,
@@ -102,7 +102,7 @@ def test_tuning_a_toy_problem_reaches_its_known_optimum():
 
 
 def test_a_poisoned_realization_is_left_out_and_reported(linear_system):
-    problem, plant, G, _ = linear_system
+    problem, plant, _, _ = linear_system
     policy = jaxilc.GradientILC(problem, plant, gain=2e-7)
     u0 = jnp.zeros_like(problem.target)
     clean = jaxilc.study(policy, plant, u0, iterations=3, realizations=4, noise_std=3e-4, seed=5)

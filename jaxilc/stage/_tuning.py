@@ -5,7 +5,8 @@ experiments. Plain data in, plain data out; :mod:`jaxilc.tune_letter` writes the
 NL2 plays the machine, LM supplies the derivatives, the start is the time-optimal input.
 Tuning costs ``steps × realizations × (iterations + 1)`` experiments; the grid then has
 ``steps`` exponents ``c`` (with the paper's ``η0 = 1``) on the same training realizations,
-and its best ``c`` is the one with the lowest mean final rms there. All three are judged
+and its best ``c`` is the one with the lowest mean measure (final rms, or its mean over the
+iterations) there. All three are judged
 on ``held_out`` noise realizations that no choice saw.
 """
 
@@ -18,6 +19,7 @@ import numpy as np
 
 from jaxilc._checks import as_array, check_int, check_nonnegative, check_positive
 from jaxilc._study import NOISE_STD
+from jaxilc._tune import MEASURES
 
 TUNED = ("schedule", "per_iteration", "weights")
 PAPER_C = 0.5
@@ -28,6 +30,7 @@ class TuneSettings(NamedTuple):
     """What ``jaxilc tune`` does."""
 
     tuned: str = "schedule"  #: η0 and c, a free η_1..η_K, or the weights Qa and Ra
+    measure: str = "final"  #: rms after the last iteration, or "area": mean rms over 1..K
     iterations: int = 10
     steps: int = 30
     learning_rate: float = 0.05
@@ -43,6 +46,8 @@ def check_tune_settings(settings: TuneSettings) -> TuneSettings:
     """Refuse settings a run could not honour, before any work starts."""
     if settings.tuned not in TUNED:
         raise ValueError(f"tuned must be one of {TUNED}, got {settings.tuned!r}")
+    if settings.measure not in MEASURES:
+        raise ValueError(f"measure must be one of {MEASURES}, got {settings.measure!r}")
     for name in ("iterations", "steps", "realizations", "held_out"):
         check_int(getattr(settings, name), name)
     for name in ("seed", "held_out_seed"):
@@ -55,13 +60,21 @@ def check_tune_settings(settings: TuneSettings) -> TuneSettings:
     return settings
 
 
-def tune_letter(settings: TuneSettings = TuneSettings(), progress: bool = True) -> dict:
+DEFAULT = TuneSettings()
+
+
+def _measure(rms: np.ndarray, measure: str) -> np.ndarray:
+    """The tuning measure of each run from rms curves ``(..., K+1)``, as :func:`jaxilc.tune` takes it."""
+    return rms[..., -1] if measure == "final" else rms[..., 1:].mean(axis=-1)
+
+
+def tune_letter(settings: TuneSettings = DEFAULT, progress: bool = True) -> dict:
     """Tune, grid-search and compare on held-out noise; every number the report needs."""
     import equinox as eqx
     import optax
 
     import jaxilc
-    import jaxilc.stage as stage
+    from jaxilc import stage
 
     settings = check_tune_settings(settings)
     K, R = settings.iterations, settings.realizations
@@ -82,7 +95,7 @@ def tune_letter(settings: TuneSettings = TuneSettings(), progress: bool = True) 
     common = dict(iterations=K, noise_std=settings.noise_std)
 
     t0 = time.perf_counter()
-    res = jaxilc.tune(start, truth, u0, tuned=tuned, bounds=bounds, steps=settings.steps,
+    res = jaxilc.tune(start, truth, u0, tuned=tuned, bounds=bounds, measure=settings.measure, steps=settings.steps,
                       optimizer=optax.adam(settings.learning_rate), realizations=R, held_out=settings.held_out,
                       seed=settings.seed, held_out_seed=settings.held_out_seed, progress=progress, **common)
     tune_seconds = time.perf_counter() - t0
@@ -93,7 +106,7 @@ def tune_letter(settings: TuneSettings = TuneSettings(), progress: bool = True) 
     grid = jaxilc.study(paper, truth, u0, realizations=R, seed=settings.seed,
                         over=(lambda p: p.step_size.c, cs), **common)
     grid_seconds = time.perf_counter() - t0
-    grid_train = grid.result.rms[:, :, -1].mean(axis=1)
+    grid_train = _measure(grid.result.rms, settings.measure).mean(axis=1)
     best_c = float(cs[int(np.argmin(grid_train))])
 
     # forward-only cost of one batched study of R realizations (compiled: the grid's program
@@ -112,17 +125,17 @@ def tune_letter(settings: TuneSettings = TuneSettings(), progress: bool = True) 
     judged = {}
     for label, policy in contenders.items():
         s = jaxilc.study(policy, truth, u0, realizations=settings.held_out, seed=settings.held_out_seed, **common)
-        final = s.result.rms[0, :, -1]
+        m = _measure(s.result.rms, settings.measure)[0]
         judged[label] = {"median": s.summary.median[0], "lo": s.summary.q05[0], "hi": s.summary.q95[0],
-                         "final_mean": float(final.mean()), "final_std": float(final.std()),
-                         "final_sem": float(final.std(ddof=1) / np.sqrt(final.size)) if final.size > 1 else float("nan")}
+                         "mean": float(m.mean()), "std": float(m.std()),
+                         "sem": float(m.std(ddof=1) / np.sqrt(m.size)) if m.size > 1 else float("nan")}
     params = res.params if isinstance(res.params, tuple) else (res.params,)
     return {
         "settings": settings._asdict(),
         "tuned_params": [np.asarray(p) for p in params],
         "train": res.train, "held_out": res.held_out, "skipped": res.skipped,
         "step_seconds": res.seconds, "tune_seconds": tune_seconds, "forward_seconds": forward_seconds,
-        "grid": {"c": cs, "train_mean_final": grid_train, "best_c": best_c, "seconds": grid_seconds},
+        "grid": {"c": cs, "train_mean": grid_train, "best_c": best_c, "seconds": grid_seconds},
         "held_out_comparison": judged,
         "experiments": {"tuning": settings.steps * R * (K + 1), "grid": cs.size * R * (K + 1)},
     }
