@@ -19,7 +19,8 @@ batched forward and one backward pass through every trial, QP and model call.
 Parameters keep their constraints by reparametrisation, :math:`x = T(\theta)`, with
 :math:`\theta` free: ``"positive"`` :math:`x = x_0 \odot e^{\theta}` (log-scale; entries
 that start at zero stay zero, e.g. the off-diagonal of a weight matrix), ``"unit"``
-:math:`x = \sigma(\theta) \in (0, 1)` (a step size), ``"real"`` :math:`x = x_0 + \theta`.
+:math:`x = e^{\theta} \in (0, 1]` with :math:`\theta \le 0` kept by projection after each
+step (a step size, full steps included), ``"real"`` :math:`x = x_0 + \theta`.
 :math:`\theta_0` maps to the policy's own values.
 
 A realization whose value or gradient is not finite, or whose run had a QP or measurement
@@ -46,7 +47,7 @@ from jaxilc._solver import Status
 from jaxilc._study import NOISE_STD, mark_leaves, pick_leaves
 
 MEASURES = ("final", "area")
-BOUNDS = ("positive", "unit", "real")
+BOUNDS = ("positive", "unit", "real")  #: (0, ∞) log-scale, (0, 1] by projection, free
 
 
 class Evaluation(NamedTuple):
@@ -77,7 +78,8 @@ class TuningObjective:
         realizations, noise_std, seed: the noise draws, as for :func:`jaxilc.study` (the same
             ``seed`` gives the same keys).
 
-    ``theta0`` maps to the policy's values; ``params(theta)`` gives the tuned values,
+    ``theta0`` maps to the policy's values; ``project(theta)`` puts ``"unit"`` coordinates
+    back on :math:`\theta \le 0`; ``params(theta)`` gives the tuned values,
     ``policy_at(theta)`` the policy holding them, ``evaluate(theta, grad=True)`` an
     :class:`Evaluation`. One compilation serves every ``theta`` (and every objective of the
     same structure and shapes).
@@ -119,6 +121,11 @@ class TuningObjective:
                                bounds=self.bounds, measure=self.measure, quantile=self.quantile,
                                penalty=self.penalty, realizations=realizations, noise_std=self.noise_std,
                                seed=seed)
+
+    def project(self, theta) -> tuple:
+        """``theta`` with every ``"unit"`` coordinate at most 0 (its value at most 1)."""
+        return tuple(jnp.minimum(t, 0.0) if kind == "unit" else t
+                     for kind, t in zip(self.bounds, self._check_theta(theta)))
 
     def params(self, theta) -> tuple:
         """The tuned values :math:`x = T(\\theta)`, one array per tuned leaf."""
@@ -196,10 +203,9 @@ def _theta0(x, kind: str, i: int) -> jax.Array:
                              f"(zeros stay zero), got {x}")
         return jnp.zeros(x.shape)
     if kind == "unit":
-        if np.any(x <= 0) or np.any(x >= 1):
-            raise ValueError(f"tuned leaf {i} with bounds 'unit' must start inside (0, 1) (e.g. 0.99 "
-                             f"for a full step), got {x}")
-        return jnp.asarray(np.log(x) - np.log1p(-x))
+        if np.any(x <= 0) or np.any(x > 1):
+            raise ValueError(f"tuned leaf {i} with bounds 'unit' must start in (0, 1], got {x}")
+        return jnp.asarray(np.log(x))
     return jnp.zeros(x.shape)
 
 
@@ -207,7 +213,7 @@ def _transform(kind: str, theta, x0):
     if kind == "positive":
         return x0 * jnp.exp(theta)
     if kind == "unit":
-        return jax.nn.sigmoid(theta)
+        return jnp.exp(theta)
     return x0 + theta
 
 
@@ -303,7 +309,7 @@ def tune(policy: Policy, plant: Plant, u0, *, iterations: int, tuned, bounds="po
         if step < steps:
             if ev.grad is not None:
                 updates, state = optimizer.update(ev.grad, state, theta)
-                theta = optax.apply_updates(theta, updates)
+                theta = objective.project(optax.apply_updates(theta, updates))
             seconds.append(time.perf_counter() - t0)
         bar.set_postfix(train=f"{ev.value:.4g}", held_out=f"{checked[-1]:.4g}")
     skipped = np.asarray(skipped)

@@ -51,12 +51,14 @@ def test_gradient_of_a_per_iteration_schedule_area_and_quantile(nonlinear_system
     for i in range(3):
         _fd_check(objective, ev, 0, (i,))
 
-    # the bounds hold whatever the optimiser does: a step size stays in (0, 1)
+    # the bounds hold whatever the optimiser does: a step size stays in (0, 1], and the
+    # descent direction here (longer steps) takes the first ones to a full step
     res = jaxilc.tune(policy, plant, problem.target, iterations=3, realizations=4, noise_std=1e-5,
                       tuned=lambda p: p.step_size.etas, bounds="unit", measure="area", quantile=0.7,
-                      steps=4, optimizer=optax.sgd(1e6), held_out=2, progress=False)
+                      steps=4, optimizer=optax.adam(1.0), held_out=2, progress=False)
     assert res.params.shape == (5, 3)
-    assert np.all((res.params > 0) & (res.params < 1))
+    assert np.all((res.params > 0) & (res.params <= 1))
+    assert np.any(res.params[-1] == 1.0)
     np.testing.assert_allclose(res.params[0], [0.9, 0.6, 0.5], rtol=1e-12)
     np.testing.assert_allclose(res.policy.step_size.etas, res.params[-1], rtol=1e-12)
 
@@ -136,7 +138,7 @@ def test_a_poisoned_realization_is_left_out_and_reported(linear_system):
     (dict(tuned=lambda p: p.nothing), "where.policy. failed"),
     (dict(bounds="open"), "bounds must be one of"),
     (dict(bounds=("unit", "unit")), "one per tuned leaf"),
-    (dict(bounds="unit", gain=1.0), "inside .0, 1."),
+    (dict(bounds="unit", gain=1.5), r"start in \(0, 1\]"),
     (dict(measure="best"), "measure must be"),
     (dict(quantile=1.5), "quantile must lie"),
     (dict(penalty=-1.0), "penalty must be non-negative"),

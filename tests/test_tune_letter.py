@@ -24,7 +24,7 @@ def test_a_small_tuning_run_writes_its_report(tmp_path, capsys):
     tuned = next(v for label, v in judged.items() if label.startswith("tuned"))
     np.testing.assert_allclose(results["held_out"][-1], tuned["mean"], rtol=1e-12)
     eta0, c = (p[-1] for p in results["tuned_params"])
-    assert 0 < eta0 < 1 and c > 0
+    assert 0 < eta0 <= 1 and c > 0
     assert "held-out realizations" in capsys.readouterr().out
     with pytest.raises(SystemExit):  # a second run does not overwrite it
         cli.main(["tune", "--out", str(out), *SMALL])

@@ -23,7 +23,6 @@ from jaxilc._tune import MEASURES
 
 TUNED = ("schedule", "per_iteration", "weights")
 PAPER_C = 0.5
-FULL_STEP = 0.99  #: a step size tuned in (0, 1) starts here where the paper takes a full step
 
 
 class TuneSettings(NamedTuple):
@@ -83,10 +82,10 @@ def tune_letter(settings: TuneSettings = DEFAULT, progress: bool = True) -> dict
     paper = jaxilc.SQPILC(problem, stage.load_model("lm"), step_size=jaxilc.power_decay(1.0, PAPER_C),
                           jacobian=stage.load_jacobian("lm"), constant_jacobian=True)
     if settings.tuned == "schedule":
-        start = eqx.tree_at(lambda p: p.step_size.eta0, paper, jaxilc.power_decay(FULL_STEP, PAPER_C).eta0)
+        start = paper
         tuned, bounds = (lambda p: (p.step_size.eta0, p.step_size.c)), ("unit", "positive")
     elif settings.tuned == "per_iteration":
-        etas = np.minimum(np.arange(1, K + 1) ** -PAPER_C, FULL_STEP)
+        etas = np.arange(1, K + 1) ** -PAPER_C  # the paper's schedule, free from here
         start = eqx.tree_at(lambda p: p.step_size, paper, jaxilc.per_iteration(etas))
         tuned, bounds = (lambda p: p.step_size.etas), "unit"
     else:
