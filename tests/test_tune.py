@@ -55,7 +55,7 @@ def test_gradient_of_a_per_iteration_schedule_area_and_quantile(nonlinear_system
     # descent direction here (longer steps) takes the first ones to a full step
     res = jaxilc.tune(policy, plant, problem.target, iterations=3, realizations=4, noise_std=1e-5,
                       tuned=lambda p: p.step_size.etas, bounds="unit", measure="area", quantile=0.7,
-                      steps=4, optimizer=optax.adam(1.0), held_out=2, progress=False)
+                      steps=4, optimizer=optax.adam(1.0), held_out=4, progress=False)
     assert res.params.shape == (5, 3)
     assert np.all((res.params > 0) & (res.params <= 1))
     assert np.any(res.params[-1] == 1.0)
@@ -126,7 +126,7 @@ def test_a_poisoned_realization_is_left_out_and_reported(linear_system):
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = jaxilc.tune(policy, poisoned, u0, **kwargs, steps=2, held_out=2, progress=False,
+        res = jaxilc.tune(policy, poisoned, u0, **kwargs, steps=2, held_out=4, progress=False,
                           optimizer=optax.sgd(1e-3))
     assert res.skipped[0].sum() == 1 and np.all(np.isfinite(res.params))
     assert any("left out" in str(w.message) for w in caught)

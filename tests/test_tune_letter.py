@@ -8,7 +8,7 @@ import pytest
 from jaxilc import cli
 from jaxilc.tune_letter import FILES
 
-SMALL = ["--iterations", "3", "--steps", "2", "--realizations", "2", "--held-out", "3"]
+SMALL = ["--iterations", "3", "--steps", "2", "--realizations", "2", "--held-out", "2"]
 
 
 def test_a_small_tuning_run_writes_its_report(tmp_path, capsys):
