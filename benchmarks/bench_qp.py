@@ -88,9 +88,9 @@ def casadi_osqp(policy, state, y, repeats):
     opts = {"osqp": {"eps_abs": EPS_OSQP, "eps_rel": EPS_OSQP, "max_iter": 200_000, "verbose": False,
                      "polish": True}, "error_on_fail": False}
     solver = ca.conic("S", "osqp", {"h": h.sparsity(), "a": a.sparsity()}, opts)
-    args = dict(h=h, g=ca.DM(q), a=a, lba=ca.DM(np.concatenate([b, np.maximum(l, -BIG)])),
-                uba=ca.DM(np.concatenate([b, np.minimum(u, BIG)])),
-                lbx=ca.DM(np.maximum(lb, -BIG)), ubx=ca.DM(np.minimum(ub, BIG)))
+    args = {"h": h, "g": ca.DM(q), "a": a, "lba": ca.DM(np.concatenate([b, np.maximum(l, -BIG)])),
+                "uba": ca.DM(np.concatenate([b, np.minimum(u, BIG)])),
+                "lbx": ca.DM(np.maximum(lb, -BIG)), "ubx": ca.DM(np.minimum(ub, BIG))}
     t = median_time(lambda: solver(**args), repeats)
     return t, np.asarray(solver(**args)["x"]).ravel()[: state.u.size]
 
@@ -204,8 +204,8 @@ def jaxilc_split(policy, state, y, repeats):
     t_step = median_time(lambda: policy.step(state, y), repeats)
     sol, status, iters = solve(qp, warm, kept_setup, start)
     active = int(np.sum(np.abs(np.concatenate([np.asarray(sol.z), np.asarray(sol.z_box)])) > 0))
-    return dict(step=t_step, jac=t_jac, build=t_build, solve=t_solve, iters=int(iters),
-                status=int(status), active=active, qp=_np(qp), x=np.asarray(sol.x))
+    return {"step": t_step, "jac": t_jac, "build": t_build, "solve": t_solve, "iters": int(iters),
+                "status": int(status), "active": active, "qp": _np(qp), "x": np.asarray(sol.x)}
 
 
 def workload(name, policy, plant, u0, iterations, repeats, others=True, piqp_count=2, new_matrices=False):
@@ -230,7 +230,7 @@ def workload(name, policy, plant, u0, iterations, repeats, others=True, piqp_cou
         for k, (t, x) in results.items():
             rows[k].append(t)
             errs[k].append(np.nan if ref is None else np.abs(x - ref).max() / np.abs(ref).max())
-    med = lambda v: statistics.median(v) if v else float("nan")  # noqa: E731
+    med = lambda v: statistics.median(v) if v else float("nan")
     base = med(rows["CasADi+OSQP"])
     print(f"\n{name}: {len(pairs)} QPs")
     print(f"  {'solver':<18}{'median [ms]':>12}{'min–max [ms]':>18}{'CasADi+OSQP / it':>18}{'max err':>10}")
@@ -292,8 +292,8 @@ def main():
 
     prob = stage.problem()
     nl2, lm, nl1 = stage.load_model("nl2"), stage.load_model("lm"), stage.load_model("nl1")
-    models = {"LM": (lm, dict(jacobian=stage.load_jacobian("lm"), constant_jacobian=True)),
-              "NL1": (nl1, dict(jacobian=stage.load_jacobian("nl1")))}
+    models = {"LM": (lm, {"jacobian": stage.load_jacobian("lm"), "constant_jacobian": True}),
+              "NL1": (nl1, {"jacobian": stage.load_jacobian("nl1")})}
     summary = {}
     print("\n1. the letter (N = 314), NL2 as the machine")
     for start in ("constant_velocity", "time_optimal"):
@@ -314,7 +314,7 @@ def main():
         sq = jaxilc.TrackingProblem(target, stage.DT, Qa=1e6, Ra=1e-4, v_max=2.0, a_max=5.0,
                                     j_max=3000.0, workspace=(-0.01, 0.01))
         big = n > 700
-        for name, model, kw in (("nonlinear", nonlinear, {}), ("linear", linear, dict(constant_jacobian=True))):
+        for name, model, kw in (("nonlinear", nonlinear, {}), ("linear", linear, {"constant_jacobian": True})):
             policy = jaxilc.SQPILC(sq, model, step_size=jaxilc.power_decay(1.0, 0.5), solver=FAST, **kw)
             growth[name, n] = workload(f"square, {name} model, N = {n}", policy, plant, target,
                                        2 if big else K, 1 if big else R, others=not big and n <= 314 or

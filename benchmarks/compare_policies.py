@@ -34,7 +34,7 @@ def limit_ratio(problem, u) -> np.ndarray:
 
 
 def letter():
-    import jaxilc.stage as stage
+    from jaxilc import stage
 
     problem = stage.problem()
     u0 = stage.initial_input("constant_velocity")

@@ -24,7 +24,8 @@ input, so a transient failure costs one experiment and never a bad step.
 from __future__ import annotations
 
 import abc
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -447,7 +448,7 @@ class SQPILC(Policy):
         step, status, iters, working_set = self._solve_subproblem(state, y, active=active)
         status = jnp.where(measured, status, jnp.int32(Status.BAD_MEASUREMENT))
         ok = status == Status.SOLVED
-        keep = lambda a, b: jnp.where(ok, a, b)  # noqa: E731  (a failed step never enters)
+        keep = lambda a, b: jnp.where(ok, a, b)
         du, dp = keep(step.du, 0.0), keep(step.dp, 0.0)
         eta = jnp.asarray(self.step_size(state.k + 1), jnp.float64)
         state = ILCState(

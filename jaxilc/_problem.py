@@ -69,7 +69,7 @@ class TrackingProblem:
             ``None`` (absent), a scalar or per input axis; ``inf`` entries leave an axis free.
         workspace: ``(lower, upper)`` box on every output sample, each scalar or ``(m,)``.
 
-    Example:
+    Examples:
         >>> import jax.numpy as jnp
         >>> prob = TrackingProblem(jnp.zeros((50, 2)), 0.01, a_max=2.0)
         >>> prob.n_samples, prob.n_outputs

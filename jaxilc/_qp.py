@@ -220,7 +220,7 @@ def ruiz_equilibrate(qp: QP, iterations: int = 5) -> tuple[QP, Scaling]:
         col = d * jnp.maximum(jnp.maximum(colmax(absP, d), colmax(absA, e)), colmax(absC, f))
         return d * _inv_sqrt(col), e * _inv_sqrt(e * rowmax(absA, d)), f * _inv_sqrt(f * rowmax(absC, d))
 
-    ones = lambda a: jnp.ones(a.shape[0], qp.q.dtype)  # noqa: E731
+    ones = lambda a: jnp.ones(a.shape[0], qp.q.dtype)
     d, e, f = jax.lax.fori_loop(0, iterations, sweep, (ones(qp.q), ones(qp.b), ones(qp.l)))
     Ps = d[:, None] * qp.P * d[None, :]
     qs = d * qp.q
@@ -241,6 +241,10 @@ def ruiz_equilibrate(qp: QP, iterations: int = 5) -> tuple[QP, Scaling]:
 
 
 def unscale_solution(sol: QPSolution, s: Scaling) -> QPSolution:
+    r"""The solution of the QP that :func:`ruiz_equilibrate` scaled, back in the original
+    variables and multipliers (:class:`Scaling` ``d, e, f, c``): :math:`x = d \odot \bar x`,
+    :math:`y = e \odot \bar y / c`, :math:`z = f \odot \bar z / c`,
+    :math:`z_{box} = \bar z_{box} / (c\, d)`."""
     return QPSolution(s.d * sol.x, s.e * sol.y / s.c, s.f * sol.z / s.c, sol.z_box / (s.c * s.d))
 
 

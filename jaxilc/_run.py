@@ -105,7 +105,7 @@ def run_loop(policy: Policy, plant: Plant, u0, iterations: int, key, noise_std, 
                           0.0 * info.eta, jnp.int32(Status.CONVERGED), jnp.zeros((), jnp.int32))
         # what the update passed through (data fixed for the run) stays as it is: a `where`
         # would, under vmap, copy it for every member
-        pick = lambda a, b: a if a is b else jnp.where(done, a, b)  # noqa: E731
+        pick = lambda a, b: a if a is b else jnp.where(done, a, b)
         state = jax.tree.map(pick, state, new)
         info = jax.tree.map(pick, frozen, info)
         done = done | ((info.status == Status.SOLVED) & (info.step_norm < policy.tol))
@@ -119,7 +119,7 @@ def run_loop(policy: Policy, plant: Plant, u0, iterations: int, key, noise_std, 
     _, (u, y, p, rms, norm, eta, status, iters) = jax.lax.scan(
         iteration, (state0, y0, jnp.zeros((), bool)), keys[1:]
     )
-    cat = lambda first, rest: jnp.concatenate([first[None], rest])  # noqa: E731
+    cat = lambda first, rest: jnp.concatenate([first[None], rest])
     return ILCResult(cat(u0, u), cat(y0, y), cat(y0, p), cat(rms0, rms), norm, eta, status, iters)
 
 

@@ -8,7 +8,7 @@ under :func:`jaxilc.run`'s jit.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -55,8 +55,9 @@ def power_decay(eta0=1.0, c=0.5) -> PowerDecay:
     ``eta0`` and ``c`` may be traced (``jax.vmap`` over ``c``, ``jax.grad`` w.r.t. both);
     concrete values are checked here, once: ``eta0 > 0``, ``c >= 0``.
 
-    >>> float(power_decay(1.0, 0.5)(4))
-    0.5
+    Examples:
+        >>> float(power_decay(1.0, 0.5)(4))
+        0.5
     """
     eta0 = as_array(eta0, "eta0", ndim=0)
     c = as_array(c, "c", ndim=0)
@@ -77,8 +78,9 @@ def per_iteration(etas) -> PerIteration:
     each ``> 0``); iterations after the ``K``-th keep :math:`\eta_K`. Its ``etas`` are one
     leaf, so :func:`jaxilc.tune` can learn the whole schedule.
 
-    >>> [float(per_iteration([1.0, 0.5])(k)) for k in (1, 2, 3)]
-    [1.0, 0.5, 0.5]
+    Examples:
+        >>> [float(per_iteration([1.0, 0.5])(k)) for k in (1, 2, 3)]
+        [1.0, 0.5, 0.5]
     """
     etas = as_array(etas, "etas", ndim=1)
     if etas.shape[0] == 0:

@@ -66,8 +66,7 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     import tqdm
 
     import jaxilc
-    import jaxilc.stage as stage
-    from jaxilc import plots
+    from jaxilc import plots, stage
 
     settings = check_settings(settings)
     out = Path(out)

@@ -84,7 +84,7 @@ def test_hot_start_changes_the_path_not_the_answer():
         "flipped": jax.tree_util.tree_map(lambda a: -a, cold),
     }
     for name, warm in guesses.items():
-        sol, status, iters = jaxilc.solve_qp(qp, "active_set", warm)
+        sol, status, _iters = jaxilc.solve_qp(qp, "active_set", warm)
         assert int(status) == jaxilc.Status.SOLVED, name
         np.testing.assert_allclose(sol.x, cold.x, rtol=1e-9, atol=1e-10, err_msg=name)
     _, _, it_hot = jaxilc.solve_qp(qp, "active_set", cold)
@@ -160,7 +160,7 @@ def test_every_status_has_a_message():
 
 
 def test_bands_are_the_difference_rows(linear_system):
-    problem, plant, G, _ = linear_system
+    problem, plant, _G, _ = linear_system
     u = problem.target
     F = jaxilc.model_jacobian(plant, u)
     R, _ = problem.cost_hessian(2)
@@ -188,9 +188,9 @@ def test_kept_setup_equals_rebuilding_and_the_reference(linear_system, monkeypat
     F = jnp.asarray(G)
     runs = {}
     for name, kw in {
-        "kept": dict(jacobian=F, solver=AS),
-        "recomputed": dict(jacobian="fwd", solver=AS),
-        "proxsuite": dict(jacobian="fwd", solver=jaxilc.QPSolver("proxsuite", eps_abs=1e-12)),
+        "kept": {"jacobian": F, "solver": AS},
+        "recomputed": {"jacobian": "fwd", "solver": AS},
+        "proxsuite": {"jacobian": "fwd", "solver": jaxilc.QPSolver("proxsuite", eps_abs=1e-12)},
     }.items():
         policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(0.8, 0.5), **kw)
         runs[name] = jaxilc.run(policy, plant, u0, 6, key=jax.random.key(1), noise_std=1e-6)

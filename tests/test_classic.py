@@ -175,7 +175,7 @@ def test_lifted_convergence_is_the_known_input_map_and_predicts_the_run(linear_s
     heuristic = jaxilc.HeuristicILC(problem, kp=0.8, kd=1e-3, lead=1, q_cutoff=15.0)
     check = jaxilc.lifted_convergence(heuristic, G)
     eye = jnp.eye(n)
-    to_traj = lambda f: jax.vmap(lambda col: f(col.reshape(problem.target.shape)).ravel(), 1, 1)(eye)  # noqa: E731
+    to_traj = lambda f: jax.vmap(lambda col: f(col.reshape(problem.target.shape)).ravel(), 1, 1)(eye)
     Qf, L = np.asarray(to_traj(heuristic.q_filter)), np.asarray(to_traj(heuristic.learning))
     np.testing.assert_allclose(check.T, Qf @ (np.eye(n) - L @ G), rtol=1e-9, atol=1e-12)
     assert float(check.spectral_radius) == pytest.approx(np.abs(np.linalg.eigvals(Qf @ (np.eye(n) - L @ G))).max())

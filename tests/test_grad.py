@@ -57,5 +57,6 @@ def test_grad_wrt_u0_and_model_parameter(setting):
 
 def test_grad_through_the_full_form_matches_condensed(setting):
     problem, plant, model = setting
-    grads = [jax.grad(lambda e: final_rms(problem, plant, model, eta0=e, formulation=f))(0.7) for f in ("condensed", "full")]
+    grads = [jax.grad(lambda e, f=f: final_rms(problem, plant, model, eta0=e, formulation=f))(0.7)
+             for f in ("condensed", "full")]
     np.testing.assert_allclose(grads[0], grads[1], rtol=1e-5)

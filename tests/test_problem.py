@@ -39,7 +39,7 @@ def test_cost_gradient_and_hessian_match_autodiff():
     np.testing.assert_allclose(g_u, ref_u, rtol=1e-10)
     np.testing.assert_allclose(g_p, ref_p, rtol=1e-10)
     R, Q = problem.cost_hessian(2)
-    flat = lambda f: lambda x: f(x.reshape(12, 2))  # noqa: E731
+    flat = lambda f: lambda x: f(x.reshape(12, 2))
     np.testing.assert_allclose(R, jax.hessian(flat(lambda uu: problem.cost(uu, p)))(u.ravel()), rtol=1e-9)
     np.testing.assert_allclose(Q, jax.hessian(flat(lambda pp: problem.cost(u, pp)))(p.ravel()), rtol=1e-9)
 

@@ -10,7 +10,7 @@ from jaxilc._qp import build_condensed, build_full, step_from_condensed, step_fr
 
 
 def _setting(linear_system, seed=0):
-    problem, plant, G, c = linear_system
+    problem, plant, _G, _c = linear_system
     rng = np.random.default_rng(seed)
     u = problem.target + 1e-3 * jnp.asarray(rng.standard_normal(problem.target.shape))
     p = plant(u) + 1e-4 * jnp.asarray(rng.standard_normal(problem.target.shape))
@@ -21,7 +21,7 @@ def _setting(linear_system, seed=0):
 
 
 def _kkt_residual(qp, sol):
-    P, q, A, b, C, l, u, lb, ub = (np.asarray(a) for a in qp)
+    P, q, A, b, C, l, u, _lb, _ub = (np.asarray(a) for a in qp)
     x, y, z, zb = (np.asarray(a) for a in sol)
     stat = P @ x + q + A.T @ y + C.T @ z + zb
     scale = 1.0 + np.abs(q).max()
@@ -82,8 +82,8 @@ def test_scaling_changes_nothing_but_the_path(linear_system):
     for norms in (np.abs(kkt).max(0), np.abs(np.asarray(scaled.C)).max(1)):
         assert 0.5 < norms.min() and norms.max() < 2.0
     solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-11, max_iter=100_000, warm_start=False)
-    sol_s, st_s, it_s = jaxilc.solve_qp(scaled, solver)
-    sol_u, st_u, it_u = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-7, max_iter=100_000, warm_start=False))
+    sol_s, st_s, _it_s = jaxilc.solve_qp(scaled, solver)
+    sol_u, st_u, _it_u = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-7, max_iter=100_000, warm_start=False))
     assert int(st_s) == int(st_u) == jaxilc.Status.SOLVED
     x_s = jaxilc.unscale_solution(sol_s, s).x
     np.testing.assert_allclose(x_s, sol_u.x, rtol=1e-5, atol=1e-5 * float(jnp.abs(x_s).max()))
@@ -148,12 +148,12 @@ def test_qp_vjp_matches_finite_differences(backend, equality, definite):
     P = M @ M.T + np.eye(n)
     if not definite:
         P[0, :] = P[:, 0] = 0.0
-    base = dict(
-        P=jnp.asarray(P), q=jnp.asarray(rng.standard_normal(n)).at[0].set(-3.0 if not definite else 0.1),
-        A=jnp.asarray(rng.standard_normal((1 if equality else 0, n))), b=jnp.array([0.3] if equality else []),
-        C=jnp.asarray(rng.standard_normal((3, n))), l=jnp.full(3, -0.2), u=jnp.full(3, 0.2),
-        lb=jnp.full(n, -0.5), ub=jnp.full(n, 0.25),
-    )
+    base = {
+        "P": jnp.asarray(P), "q": jnp.asarray(rng.standard_normal(n)).at[0].set(-3.0 if not definite else 0.1),
+        "A": jnp.asarray(rng.standard_normal((1 if equality else 0, n))), "b": jnp.array([0.3] if equality else []),
+        "C": jnp.asarray(rng.standard_normal((3, n))), "l": jnp.full(3, -0.2), "u": jnp.full(3, 0.2),
+        "lb": jnp.full(n, -0.5), "ub": jnp.full(n, 0.25),
+    }
     solver = jaxilc.QPSolver(backend, eps_abs=1e-11 if backend == "active_set" else 1e-12)
     weights = jnp.asarray(rng.standard_normal(n))
 

@@ -5,8 +5,7 @@ import json
 import numpy as np
 import pytest
 
-import jaxilc.stage as stage
-from jaxilc import cli, reproduce
+from jaxilc import cli, reproduce, stage
 
 PNG = b"\x89PNG"
 

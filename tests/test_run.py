@@ -34,11 +34,11 @@ def test_policy_step_by_step_equals_run(nonlinear_system):
     res = _run_noisy(problem, plant, model, key)
     policy = jaxilc.SQPILC(problem, model, step_size=jaxilc.power_decay(1.0, 0.5))
     keys = jax.random.split(key, K + 1)
-    experiment = lambda u, k: plant(u) + 2e-6 * jax.random.normal(k, u.shape)  # noqa: E731
+    experiment = lambda u, k: plant(u) + 2e-6 * jax.random.normal(k, u.shape)
     y = experiment(problem.target, keys[0])
     state = policy.init(problem.target, y)
     for k in range(K):
-        state, info = policy.step(state, y)
+        state, _info = policy.step(state, y)
         np.testing.assert_allclose(policy.input(state), res.u[k + 1], rtol=1e-9, atol=1e-12)
         y = experiment(policy.input(state), keys[k + 1])
     assert int(state.k) == K
@@ -109,7 +109,7 @@ def test_failed_experiment_keeps_state_and_spares_the_batch(nonlinear_system):
 
 
 def test_infeasible_qp_rejects_the_step(linear_system):
-    problem, plant, _, _ = linear_system
+    problem, _plant, _, _ = linear_system
     # the model claims the output cannot move, the data puts it outside the workspace
     policy = jaxilc.SQPILC(problem, lambda u: 0.0 * u)
     state = policy.init(problem.target, problem.target)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import jaxilc
-import jaxilc.stage as stage
+from jaxilc import stage
 
 
 @pytest.fixture(scope="module")
@@ -95,14 +95,14 @@ def test_simulator_jacobian_is_finite_and_matches_finite_differences():
 @pytest.mark.parametrize(
     "change,match",
     [
-        (dict(mass=(-1.0, 2.0)), "params.mass"),
-        (dict(kv=(1e6, 1e6)), "unstable"),
-        (dict(coulomb=(-0.1, 0.0)), "params.coulomb"),
-        (dict(stiction=(1.0, 1.0)), "stiction"),
-        (dict(substeps=0), "substeps"),
-        (dict(mode_frequency=(1e6, 1e6)), "mode_frequency"),
-        (dict(kp=(1.0, 2.0, 3.0)), "params.kp"),
-        (dict(ki=(np.nan, 1.0)), "params.ki"),
+        ({"mass": (-1.0, 2.0)}, "params.mass"),
+        ({"kv": (1e6, 1e6)}, "unstable"),
+        ({"coulomb": (-0.1, 0.0)}, "params.coulomb"),
+        ({"stiction": (1.0, 1.0)}, "stiction"),
+        ({"substeps": 0}, "substeps"),
+        ({"mode_frequency": (1e6, 1e6)}, "mode_frequency"),
+        ({"kp": (1.0, 2.0, 3.0)}, "params.kp"),
+        ({"ki": (np.nan, 1.0)}, "params.ki"),
     ],
 )
 def test_simulator_rejects_unphysical_parameters(change, match):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxilc
-import jaxilc.stage as stage
+from jaxilc import stage
 from jaxilc.models import as_plant
 from jaxilc.stage import _models
 from jaxilc.stage._data import random_references

@@ -84,22 +84,22 @@ def test_study_with_an_exact_model_and_no_noise_draws_equal_realizations(linear_
 @pytest.mark.parametrize(
     "kwargs,match",
     [
-        (dict(realizations=0), "realizations"),
-        (dict(iterations=0), "iterations"),
-        (dict(noise_std=-1.0), "noise_std"),
-        (dict(over=c_of), "over must be a pair"),
-        (dict(over=(lambda p: p.model, np.ones(2))), "numeric leaves"),
-        (dict(over=(c_of, np.ones((2, 2)))), r"need shape \(P"),
-        (dict(over=(c_of, np.ones(0))), "positive leading size"),
-        (dict(over=(lambda p: (p.step_size.c, p.step_size.eta0), (np.ones(2), np.ones(3)))), "same positive"),
-        (dict(over=(lambda p: (p.step_size.c, p.step_size.eta0), (np.ones(2),))), "picks 2 leaves"),
-        (dict(over=(lambda p: p.nothing, np.ones(2))), "where\\(policy\\) failed"),
+        ({"realizations": 0}, "realizations"),
+        ({"iterations": 0}, "iterations"),
+        ({"noise_std": -1.0}, "noise_std"),
+        ({"over": c_of}, "over must be a pair"),
+        ({"over": (lambda p: p.model, np.ones(2))}, "numeric leaves"),
+        ({"over": (c_of, np.ones((2, 2)))}, r"need shape \(P"),
+        ({"over": (c_of, np.ones(0))}, "positive leading size"),
+        ({"over": (lambda p: (p.step_size.c, p.step_size.eta0), (np.ones(2), np.ones(3)))}, "same positive"),
+        ({"over": (lambda p: (p.step_size.c, p.step_size.eta0), (np.ones(2),))}, "picks 2 leaves"),
+        ({"over": (lambda p: p.nothing, np.ones(2))}, "where\\(policy\\) failed"),
     ],
 )
 def test_study_rejects_bad_arguments(linear_system, kwargs, match):
     problem, plant, _, _ = linear_system
     policy = jaxilc.SQPILC(problem, plant)
-    args = dict(iterations=2, realizations=1) | kwargs
+    args = {"iterations": 2, "realizations": 1} | kwargs
     with pytest.raises(ValueError, match=match):
         jaxilc.study(policy, plant, problem.target, **args)
 

@@ -4,9 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import qpsolvers
+from conftest import DT
 
 import jaxilc
-from conftest import DT
 
 
 def reference_optimum(problem, G, c):
@@ -15,7 +15,7 @@ def reference_optimum(problem, G, c):
     N = problem.n_samples
     xi = np.asarray(problem.target).ravel()
     Q = np.kron(np.eye(N), np.asarray(problem.Qa))
-    D = lambda n: np.kron(np.diff(np.eye(N), n, axis=0) / DT**n, np.eye(2))  # noqa: E731
+    D = lambda n: np.kron(np.diff(np.eye(N), n, axis=0) / DT**n, np.eye(2))
     Ra = np.kron(np.eye(N - 2), float(problem.Ra) * np.eye(2))
     P = 2 * (G.T @ Q @ G + D(2).T @ Ra @ D(2))
     q = 2 * G.T @ Q @ (c - xi)

@@ -115,7 +115,7 @@ def test_a_poisoned_realization_is_left_out_and_reported(linear_system):
     def poisoned(u):  # a machine that fails (NaN) once the input grows past the threshold
         return plant(u) + jnp.where(jnp.max(jnp.abs(u)) > threshold, jnp.nan, 0.0)
 
-    kwargs = dict(iterations=3, realizations=4, noise_std=3e-4, seed=5, tuned=lambda p: p.gain)
+    kwargs = {"iterations": 3, "realizations": 4, "noise_std": 3e-4, "seed": 5, "tuned": lambda p: p.gain}
     objective = jaxilc.TuningObjective(policy, poisoned, u0, **kwargs)
     ev = objective.evaluate(objective.theta0)
     bad = peak > threshold
@@ -133,24 +133,24 @@ def test_a_poisoned_realization_is_left_out_and_reported(linear_system):
 
 
 @pytest.mark.parametrize("kwargs,match", [
-    (dict(tuned="gain"), "tuned must be a function"),
-    (dict(tuned=lambda p: p.model), "numeric leaves"),
-    (dict(tuned=lambda p: p.nothing), "where.policy. failed"),
-    (dict(bounds="open"), "bounds must be one of"),
-    (dict(bounds=("unit", "unit")), "one per tuned leaf"),
-    (dict(bounds="unit", gain=1.5), r"start in \(0, 1\]"),
-    (dict(measure="best"), "measure must be"),
-    (dict(quantile=1.5), "quantile must lie"),
-    (dict(penalty=-1.0), "penalty must be non-negative"),
-    (dict(realizations=0), "realizations must be"),
-    (dict(held_out_seed=0), "held_out_seed must differ"),
-    (dict(optimizer="adam"), "optimizer must be an optax"),
-    (dict(steps=-1), "steps must be"),
+    ({"tuned": "gain"}, "tuned must be a function"),
+    ({"tuned": lambda p: p.model}, "numeric leaves"),
+    ({"tuned": lambda p: p.nothing}, "where.policy. failed"),
+    ({"bounds": "open"}, "bounds must be one of"),
+    ({"bounds": ("unit", "unit")}, "one per tuned leaf"),
+    ({"bounds": "unit", "gain": 1.5}, r"start in \(0, 1\]"),
+    ({"measure": "best"}, "measure must be"),
+    ({"quantile": 1.5}, "quantile must lie"),
+    ({"penalty": -1.0}, "penalty must be non-negative"),
+    ({"realizations": 0}, "realizations must be"),
+    ({"held_out_seed": 0}, "held_out_seed must differ"),
+    ({"optimizer": "adam"}, "optimizer must be an optax"),
+    ({"steps": -1}, "steps must be"),
 ])
 def test_bad_arguments_are_refused_by_name(linear_system, kwargs, match):
     problem, plant, _, _ = linear_system
     kwargs = dict(kwargs)
     policy = jaxilc.GradientILC(problem, plant, gain=kwargs.pop("gain", 2e-7))
-    args = dict(iterations=2, tuned=lambda p: p.gain, steps=1, progress=False)
+    args = {"iterations": 2, "tuned": lambda p: p.gain, "steps": 1, "progress": False}
     with pytest.raises(ValueError, match=match):
         jaxilc.tune(policy, plant, jnp.zeros_like(problem.target), **{**args, **kwargs})

@@ -14,7 +14,9 @@ input change older than ``window`` samples cannot move the MLP's term.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+import itertools
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -58,7 +60,7 @@ class WindowedMLP(nnx.Module):
         self.feature_mean = nnx.Variable(jnp.zeros(sizes[0]))
         self.feature_scale = nnx.Variable(jnp.full(sizes[0], input_scale))
         self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs, param_dtype=jnp.float64)
-                                for a, b in zip(sizes[:-1], sizes[1:])])
+                                for a, b in itertools.pairwise(sizes)])
 
     def __call__(self, u: jax.Array) -> jax.Array:
         return self.head(history_windows(u, self.window))

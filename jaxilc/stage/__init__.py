@@ -3,9 +3,10 @@ the trained models LM/NL1/NL2, the three initial inputs, the paper's study (sett
 jobs, the rules that judge its findings; :mod:`jaxilc.reproduce` writes its files) and
 tuning on the letter (:func:`tune_letter`; :mod:`jaxilc.tune_letter` writes its files).
 
->>> import jaxilc.stage as stage
->>> truth, model = stage.load_model("nl2"), stage.load_model("lm")
->>> u0 = stage.initial_input("constant_velocity")
+Examples:
+    >>> import jaxilc.stage as stage
+    >>> truth, model = stage.load_model("nl2"), stage.load_model("lm")
+    >>> u0 = stage.initial_input("constant_velocity")
 """
 
 from jaxilc.stage._inputs import INITIAL_INPUTS as INITIAL_INPUTS
@@ -27,14 +28,14 @@ from jaxilc.stage._paper import check_settings as check_settings
 from jaxilc.stage._paper import findings as findings
 from jaxilc.stage._paper import machine as machine
 from jaxilc.stage._paper import run_studies as run_studies
-from jaxilc.stage._tuning import TUNED as TUNED
-from jaxilc.stage._tuning import TuneSettings as TuneSettings
-from jaxilc.stage._tuning import check_tune_settings as check_tune_settings
-from jaxilc.stage._tuning import tune_letter as tune_letter
 from jaxilc.stage._simulator import DT as DT
 from jaxilc.stage._simulator import StageParams as StageParams
 from jaxilc.stage._simulator import simulator as simulator
 from jaxilc.stage._target import letter_r as letter_r
+from jaxilc.stage._tuning import TUNED as TUNED
+from jaxilc.stage._tuning import TuneSettings as TuneSettings
+from jaxilc.stage._tuning import check_tune_settings as check_tune_settings
+from jaxilc.stage._tuning import tune_letter as tune_letter
 
 WORKSPACE = ((-0.01, -0.01), (0.01, 0.01))  #: the stage's usable box for the tool tip, m
 

@@ -54,7 +54,7 @@ def initial_input(kind: str, n: int = 314) -> jax.Array:
     return _initial_input(kind, n)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _initial_input(kind: str, n: int) -> jax.Array:
     import jaxilc
     from jaxilc.stage import _models, letter_r, load_jacobian, load_model, problem
@@ -67,7 +67,7 @@ def _initial_input(kind: str, n: int) -> jax.Array:
         lm = _models.read_lm(_models.WEIGHTS_DIR / "lm.npz")
         static = jnp.sum(lm.H, axis=0)  # the response to an input held still
         dynamic = jax.jit(lambda u: u + lm(u) - (u @ static.T + lm.c[None, :]))
-        limits = dict(dt=prob.dt, v_max=float(prob.v_max), a_max=float(prob.a_max), j_max=float(prob.j_max))
+        limits = {"dt": prob.dt, "v_max": float(prob.v_max), "a_max": float(prob.a_max), "j_max": float(prob.j_max)}
         for width in ROUNDING_WIDTHS:
             try:
                 return time_optimal(round_corners(letter_r(n), width), dynamic, tolerance=CONTOUR_TOLERANCE, **limits)

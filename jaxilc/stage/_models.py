@@ -55,6 +55,9 @@ class TrainingSettings(NamedTuple):
     patience: int = 60
 
 
+DEFAULT_TRAINING = TrainingSettings()  #: the settings the shipped weights were trained with
+
+
 def _check_name(name) -> str:
     if name not in MODELS:
         raise ValueError(f"model name must be one of {MODELS}, got {name!r}")
@@ -130,7 +133,7 @@ def read_mlp(path: Path) -> WindowedMLP:
 
 
 # -- the public pieces --------------------------------------------------------------------
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _load(name: str, directory: Path):
     lm = read_lm(directory / "lm.npz")
     if name == "lm":
@@ -147,7 +150,7 @@ def load_model(name: str, directory: str | Path | None = None):
     return _load(_check_name(name), Path(directory) if directory is not None else WEIGHTS_DIR)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _jacobian(name: str, directory: Path):
     lm = read_lm(directory / "lm.npz")
     if name == "lm":
@@ -170,19 +173,19 @@ def load_mlp(name: str, directory: str | Path | None = None) -> WindowedMLP:
     return read_mlp((Path(directory) if directory is not None else WEIGHTS_DIR) / f"{name}.npz")
 
 
-def held_out_set(settings: TrainingSettings = TrainingSettings()) -> _data.Dataset:
+def held_out_set(settings: TrainingSettings = DEFAULT_TRAINING) -> _data.Dataset:
     """The held-out trajectories (acceleration ≤ 3 m/s²) and the simulator's noiseless outputs."""
     return _data.split("test", settings.seed, settings.sizes[2], noise_std=0.0)
 
 
-def sigma_table(directory: str | Path | None = None, settings: TrainingSettings = TrainingSettings()) -> dict:
+def sigma_table(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING) -> dict:
     """σ, the standard deviation of each model's prediction error against the simulator on
     the held-out trajectories, in micrometres: ``{"lm": …, "nl1": …, "nl2": …}``."""
     u, y = held_out_set(settings)
     return {name: float(jnp.std(jax.jit(jax.vmap(load_model(name, directory)))(u) - y)) * 1e6 for name in MODELS}
 
 
-def train_models(directory: str | Path | None = None, settings: TrainingSettings = TrainingSettings(),
+def train_models(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING,
                  progress: bool = True) -> dict:
     """Fit LM and train NL1 and NL2 from the seeded data; write their weights to
     ``directory`` (default: the package's). Returns per-model training information."""

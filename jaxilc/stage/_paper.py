@@ -111,7 +111,7 @@ def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: 
 def machine(truth: str):
     """The plant that plays the machine: ``"nl2"`` (the trained NL2) or ``"stage"`` (the
     physics simulator)."""
-    import jaxilc.stage as stage
+    from jaxilc import stage
 
     _check_truth(truth)
     return stage.load_model("nl2") if truth == "nl2" else stage.simulator()
@@ -144,7 +144,7 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
     import tqdm
 
     import jaxilc
-    import jaxilc.stage as stage
+    from jaxilc import stage
 
     settings = check_settings(settings)
     say = tqdm.tqdm.write if progress else (lambda *_: None)

@@ -21,7 +21,7 @@ def _pieces():
     notch = _O[1] + np.sqrt(_RO**2 - (2.0 - _O[0]) ** 2)  # outer arc meets the stem's top right
     start_angle = np.arctan2(notch - _O[1], 2.0 - _O[0])
     top, inner_top = _O[1] + _RO, _O[1] + _RI
-    line = lambda a, b: ("line", np.array(a, float), np.array(b, float))  # noqa: E731
+    line = lambda a, b: ("line", np.array(a, float), np.array(b, float))
     return [
         line((2.0, 0.0), (2.0, _O[1])),  # stem, right edge, up to the shoulder's underside
         line((2.0, _O[1]), (_O[0] - _RI, _O[1])),

@@ -91,7 +91,7 @@ def tune_letter(settings: TuneSettings = DEFAULT, progress: bool = True) -> dict
     else:
         start = paper
         tuned, bounds = (lambda p: (p.problem.Qa, p.problem.Ra)), "positive"
-    common = dict(iterations=K, noise_std=settings.noise_std)
+    common = {"iterations": K, "noise_std": settings.noise_std}
 
     t0 = time.perf_counter()
     res = jaxilc.tune(start, truth, u0, tuned=tuned, bounds=bounds, measure=settings.measure, steps=settings.steps,
