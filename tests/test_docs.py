@@ -7,8 +7,6 @@ from pathlib import Path
 
 import pytest
 
-import jaxilc
-
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 PAGES = sorted(p for p in DOCS.rglob("*.md") if "```python" in p.read_text())
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.DOTALL | re.MULTILINE)
@@ -24,7 +22,13 @@ def test_every_code_block_of_the_page_runs(page, tmp_path, monkeypatch):
 
 
 def test_the_api_reference_lists_every_export():
+    import jaxilc.models
+    import jaxilc.stage
+
     api = (DOCS / "api.md").read_text()
-    exported = [n for n in dir(jaxilc) if not n.startswith("_") and not inspect.ismodule(getattr(jaxilc, n))]
-    missing = [n for n in exported if f"::: jaxilc.{n}\n" not in api]
+    missing = []
+    for mod in (jaxilc, jaxilc.models, jaxilc.stage):
+        exported = [n for n in vars(mod) if not n.startswith("_") and n != "annotations"
+                    and not inspect.ismodule(getattr(mod, n))]
+        missing += [f"{mod.__name__}.{n}" for n in exported if f"::: {mod.__name__}.{n}\n" not in api]
     assert not missing, f"docs/api.md lacks {missing}"

@@ -1,5 +1,6 @@
-"""mkdocs hook: every name ``jaxilc`` exports needs a docstring, or the strict build fails
-(a warning from a hook is an error under ``strict: true``)."""
+"""mkdocs hook: every function and class that ``jaxilc``, ``jaxilc.models``, ``jaxilc.plots``
+or ``jaxilc.stage`` exports needs a docstring, or the strict build fails (a warning from a
+hook is an error under ``strict: true``)."""
 
 import inspect
 import logging
@@ -8,12 +9,16 @@ log = logging.getLogger("mkdocs.hooks.check_docstrings")
 
 
 def on_config(config):
-    import jaxilc
+    import importlib
 
-    for name in sorted(n for n in dir(jaxilc) if not n.startswith("_")):
-        obj = getattr(jaxilc, name)
-        if inspect.ismodule(obj) or not (inspect.isclass(obj) or callable(obj)):
-            continue
-        if not (inspect.getdoc(obj) or "").strip():
-            log.warning(f"jaxilc.{name} is exported but has no docstring")
+    for module in ("jaxilc", "jaxilc.models", "jaxilc.plots", "jaxilc.stage"):
+        mod = importlib.import_module(module)
+        for name in sorted(n for n in vars(mod) if not n.startswith("_")):
+            obj = getattr(mod, name)
+            if inspect.ismodule(obj) or not (inspect.isclass(obj) or inspect.isfunction(obj)):
+                continue
+            if getattr(obj, "__module__", "").split(".")[0] != "jaxilc":
+                continue  # imported from elsewhere (numpy, pathlib, ...), not exported
+            if not (inspect.getdoc(obj) or "").strip():
+                log.warning(f"{module}.{name} is exported but has no docstring")
     return config
