@@ -15,6 +15,9 @@ from jaxilc._classic import ModelFreeState as ModelFreeState
 from jaxilc._classic import NormOptimalILC as NormOptimalILC
 from jaxilc._classic import frequency_condition as frequency_condition
 from jaxilc._classic import lifted_convergence as lifted_convergence
+from jaxilc._persist import SavedState as SavedState
+from jaxilc._persist import load_state as load_state
+from jaxilc._persist import save_state as save_state
 from jaxilc._policy import SQPILC as SQPILC
 from jaxilc._policy import ILCState as ILCState
 from jaxilc._policy import Policy as Policy

@@ -110,6 +110,48 @@ def _tune(args, parser) -> None:
     print(f"figures and tune.json in {args.out}")
 
 
+def _add_loop(sub) -> None:
+    from jaxilc.hardware_loop import FORMATS
+
+    p = sub.add_parser(
+        "loop",
+        help="learn on a real machine through files: read y_K, write u_K+1, keep the state on disk",
+        description="One trial at a time through a folder: the machine runs u_0000, u_0001, ... and writes "
+        "each measurement as y_0000, y_0001, ... (write it under a temporary name and rename it); each "
+        "measurement makes one policy step, which writes the next input and the state (state.npz, "
+        "trials.csv) atomically. Killed at any moment, a rerun continues where it stopped, with the "
+        "same bits.",
+    )
+    p.add_argument("--setup", required=True,
+                   help="a Python file that defines `policy` (a jaxilc Policy) and optionally `u0`")
+    p.add_argument("--dir", required=True, help="the folder of inputs, measurements and the state")
+    p.add_argument("--u0", default=None, help="the first input (.npy or .csv, (N, m_u)); overrides the setup's u0")
+    p.add_argument("--format", choices=FORMATS, default="npy", help="file format of inputs and measurements")
+    p.add_argument("--wait", action="store_true", help="keep polling for the next measurement (Ctrl-C stops)")
+    p.add_argument("--poll", type=float, default=1.0, help="seconds between polls with --wait (default 1)")
+    p.add_argument("--until", type=int, default=None, help="stop once the measurement of this trial is awaited")
+
+
+def _loop(args, parser) -> None:
+    from pathlib import Path
+
+    from jaxilc import hardware_loop
+
+    try:
+        policy, u0 = hardware_loop.load_setup(args.setup)
+        if args.u0 is not None:
+            u0 = hardware_loop.read_array(Path(args.u0), Path(args.u0).suffix.lstrip(".") or "npy")
+        if args.poll <= 0:
+            raise ValueError(f"--poll must be positive, got {args.poll}")
+        hardware_loop.check_folder(Path(args.dir), policy, u0, args.format)
+    except ValueError as err:
+        parser.error(str(err))
+    try:
+        hardware_loop.loop(args.dir, policy, u0, fmt=args.format, wait=args.wait, poll=args.poll, until=args.until)
+    except KeyboardInterrupt:
+        print("stopped; the state is on disk: rerun to continue")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="jaxilc", description="SQP-based iterative learning control in JAX")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -124,6 +166,7 @@ def main(argv: list[str] | None = None) -> None:
     sub.add_parser("sigma", help="print the prediction-error table of LM, NL1, NL2 against the stage simulator")
     _add_reproduce(sub)
     _add_tune(sub)
+    _add_loop(sub)
     args = parser.parse_args(argv)
     if args.command == "demo":
         from jaxilc import demo as demo_module
@@ -142,6 +185,8 @@ def main(argv: list[str] | None = None) -> None:
         _reproduce(args, parser)
     elif args.command == "tune":
         _tune(args, parser)
+    elif args.command == "loop":
+        _loop(args, parser)
 
 
 if __name__ == "__main__":
