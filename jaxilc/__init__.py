@@ -43,6 +43,11 @@ from jaxilc._study import RMSSummary as RMSSummary
 from jaxilc._study import StudyResult as StudyResult
 from jaxilc._study import study as study
 from jaxilc._study import summarize as summarize
+from jaxilc._sweep import DaskExecutor as DaskExecutor
+from jaxilc._sweep import InProcess as InProcess
+from jaxilc._sweep import SweepResult as SweepResult
+from jaxilc._sweep import load_sweep as load_sweep
+from jaxilc._sweep import sweep as sweep
 from jaxilc._tune import Evaluation as Evaluation
 from jaxilc._tune import TuneResult as TuneResult
 from jaxilc._tune import TuningObjective as TuningObjective

@@ -91,7 +91,7 @@ def check_folder(folder: Path, policy: Policy, u0, fmt: str) -> None:
     if fresh and first.exists() and u0 is not None and not np.array_equal(read_array(first, fmt),
                                                                           np.asarray(u0, np.float64)):
         raise ValueError(f"{first} holds another first input than u0: use another --dir, or remove it")
-    if not (folder / STATE).exists() and not first.exists() and u0 is None:
+    if fresh and not first.exists() and u0 is None:
         raise ValueError(f"{folder} has no {STATE} and no {first.name}: give the first input (--u0, or u0 in the setup)")
 
 
