@@ -20,6 +20,7 @@ nav:
   - How-to guides:
       - One experiment at a time on hardware: how-to/hardware.md
       - Monte Carlo studies and sweeps: how-to/studies.md
+      - Long sweeps, resumable, on a cluster: how-to/long-sweeps.md
       - Bring a Flax model: how-to/flax.md
       - Choose a solver backend: how-to/solvers.md
       - Differentiate through a run: how-to/differentiate.md

@@ -41,7 +41,7 @@ from jaxilc._files import atomic_write, check_writable_folder
 from jaxilc._persist import digest
 from jaxilc._policy import Policy
 from jaxilc._run import ILCResult, check_run, run_loop
-from jaxilc._study import NOISE_STD, RMSSummary, pick_leaves, summarize
+from jaxilc._study import NOISE_STD, RMSSummary, mark_leaves, pick_leaves, summarize
 
 SWEEP_FORMAT = "jaxilc-sweep"
 SWEEP_VERSION = 1
@@ -239,17 +239,25 @@ def run_chunk(shared: _Shared, task: _Task) -> dict:
     """Compute one chunk (on whichever worker): the kept fields ``(n, …)`` and where."""
     g = shared.groups[task.group]
     n = task.keys.shape[0]
+    mask = mark_leaves(g.policy, _picker(g.wheres), True, len(g.wheres)) if g.wheres else None
     outputs = []
     for start in range(0, n, g.width):
         take = np.minimum(np.arange(start, start + g.width), n - 1)  # the last call is padded
-        values = tuple(v[take] for v in task.values)
+        # the members' values go in place of the leaves (as in study): the compiled program
+        # depends on which leaves are batched, never on the `where` functions themselves
+        policy = eqx.tree_at(_picker(g.wheres), g.policy, tuple(jnp.asarray(v[take]) for v in task.values)) \
+            if g.wheres else g.policy
         u0 = g.u0 if task.u0 is None else task.u0[take]
         noise = g.noise_std if task.noise_std is None else task.noise_std[take]
-        res = _members_jit(g.policy, g.wheres, g.plant, u0, task.u0 is not None, values, noise,
-                           task.noise_std is not None, g.noisy, g.iterations, task.keys[take])
+        res = _members_jit(policy, mask, g.plant, u0, task.u0 is not None, noise, task.noise_std is not None,
+                           g.noisy, g.iterations, task.keys[take])
         outputs.append({f: np.asarray(getattr(res, f)) for f in g.keep})
     kept = {f: np.concatenate([o[f] for o in outputs])[:n] for f in g.keep}
     return {"fields": kept, "env": environment()}
+
+
+def _picker(wheres):
+    return lambda p: tuple(w(p) for w in wheres)
 
 
 def environment() -> dict:
@@ -262,13 +270,13 @@ def environment() -> dict:
 
 
 @eqx.filter_jit
-def _members_jit(policy, wheres, plant, u0, u0_batched, values, noise_std, noise_batched, noisy, iterations, keys):
-    def one(values, u0, noise_std, key):
-        member = eqx.tree_at(lambda p: tuple(w(p) for w in wheres), policy, values) if wheres else policy
-        return run_loop(member, plant, u0, iterations, jax.random.wrap_key_data(key), noise_std, noisy)
+def _members_jit(policy, mask, plant, u0, u0_batched, noise_std, noise_batched, noisy, iterations, keys):
+    def one(policy, u0, noise_std, key):
+        return run_loop(policy, plant, u0, iterations, jax.random.wrap_key_data(key), noise_std, noisy)
 
-    axes = (0, 0 if u0_batched else None, 0 if noise_batched else None, 0)
-    return jax.vmap(one, in_axes=axes)(values, u0, noise_std, keys)
+    policy_axes = None if mask is None else jax.tree.map(lambda m: 0 if m else None, mask)
+    axes = (policy_axes, 0 if u0_batched else None, 0 if noise_batched else None, 0)
+    return eqx.filter_vmap(one, in_axes=axes)(policy, u0, noise_std, keys)
 
 
 # -- the plan: every check before any work --------------------------------------------------
