@@ -112,7 +112,10 @@ class DaskExecutor:
         if not isinstance(self._client, Client) or self._client.status != "running":
             raise ValueError("executor: DaskExecutor needs a running dask.distributed.Client or an address")
         try:
-            workers = self._client.scheduler_info(n_workers=-1)["workers"]
+            try:
+                workers = self._client.scheduler_info(n_workers=-1)["workers"]
+            except TypeError:  # dask.distributed before 2025 lists every worker anyway
+                workers = self._client.scheduler_info()["workers"]
         except (OSError, TimeoutError) as err:
             raise ValueError(f"executor: the Dask scheduler does not answer: {err}") from err
         if not workers:
@@ -129,8 +132,11 @@ class DaskExecutor:
 
         shared = self._client.scatter(shared, broadcast=True, hash=False)
         futures = {self._client.submit(fn, shared, task, pure=False): i for i, task in enumerate(tasks)}
-        for future in as_completed(futures):
-            yield futures[future], future.result()
+        try:
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+        finally:  # a failed chunk or an interrupted driver: stop the rest
+            self._client.cancel(list(futures))
 
 
 class _Group(NamedTuple):

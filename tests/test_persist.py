@@ -187,7 +187,8 @@ def test_loop_killed_between_measurement_and_state_resumes_bit_for_bit(tmp_path)
     proc = subprocess.run([sys.executable, "-c", dying], check=False, cwd=root, capture_output=True, text=True,
                           env=os.environ | {"PYTHONPATH": str(root)})
     assert proc.returncode == -9, proc.stderr
-    assert (killed / "u_0003.npy").exists()
+    written_by_the_killed = (killed / "u_0003.npy").read_bytes()
+    assert written_by_the_killed == (calm / "u_0003.npy").read_bytes()  # another process, the same bits
     assert jaxilc.load_state(killed / "state.npz", policy).metadata["trial"] == 2
     main(["loop", "--setup", str(setup), "--dir", str(killed)])  # the restart, by the CLI: trial 2 again
     for k in range(3, 5):
