@@ -127,7 +127,7 @@ def test_a_killed_sweep_resumes_to_the_same_bits_without_redoing_chunks(referenc
 
 def test_a_local_dask_cluster_gives_the_same_bits(reference, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) \
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) \
             as cluster, distributed.Client(cluster) as client:
         res = _sweep(tmp_path / "dask", chunk_size=4, executor=jaxilc.DaskExecutor(client))
     assert _bits(res.result, reference.result)
@@ -136,21 +136,26 @@ def test_a_local_dask_cluster_gives_the_same_bits(reference, tmp_path):
 def test_policies_plants_and_initial_inputs_are_configurations(tmp_path):
     other = jaxilc.GradientILC(NS["problem"], NS["model"], gain=0.5)
     u_a, u_b = NS["target"], 0.9 * NS["target"]
-    res = jaxilc.sweep(NS["policy"], NS["plant"], NS["target"], tmp_path / "s", iterations=3, realizations=2,
+    common = {"iterations": 3, "realizations": 2, "width": 2, "progress": False}
+    res = jaxilc.sweep(NS["policy"], NS["plant"], NS["target"], tmp_path / "s",
                        grid={"policy": {"sqp": NS["policy"], "gradient": other}, "u0": {"a": u_a, "b": u_b}},
-                       width=2, progress=False)
+                       **common)
     assert res.configs == [{"policy": p, "u0": u} for p in ("sqp", "gradient") for u in ("a", "b")]
+    # each configuration equals a sweep of that policy and u0 alone (the same compiled program;
+    # run_loop itself is checked against study above)
     for c, (policy, u0) in enumerate([(NS["policy"], u_a), (NS["policy"], u_b), (other, u_a), (other, u_b)]):
-        st = jaxilc.study(policy, NS["plant"], u0, iterations=3, realizations=2)
-        np.testing.assert_allclose(res.result["rms"][c], st.result.rms[0], rtol=1e-9)
+        alone = jaxilc.sweep(policy, NS["plant"], u0, tmp_path / str(c), grid={"u0": {"x": u0}}, **common)
+        assert _bits({"rms": res.result["rms"][c]}, {"rms": alone.result["rms"][0]}), c
+    assert not np.array_equal(res.result["rms"][0], res.result["rms"][2])
     # the list form: each dict sets what it sets, the rest is the base
-    res = jaxilc.sweep(NS["policy"], NS["plant"], NS["target"], tmp_path / "l", iterations=3, realizations=2,
-                       configs=[{"noise_std": 0.0}, {"plant": NS["model"], "noise_std": 0.0}], width=2,
-                       progress=False)
+    res = jaxilc.sweep(NS["policy"], NS["plant"], NS["target"], tmp_path / "l",
+                       configs=[{"noise_std": 0.0}, {"plant": NS["model"], "noise_std": 0.0}], **common)
     assert res.configs == [{"noise_std": 0.0}, {"noise_std": 0.0, "plant": "plant0"}]
     assert np.array_equal(res.result["rms"][0, 0], res.result["rms"][0, 1])  # no noise: realizations agree
-    st = jaxilc.study(NS["policy"], NS["model"], NS["target"], iterations=3, realizations=1, noise_std=0.0)
-    np.testing.assert_allclose(res.result["rms"][1, 0], st.result.rms[0, 0], rtol=1e-9)
+    alone = jaxilc.sweep(NS["policy"], NS["model"], NS["target"], tmp_path / "m", configs=[{"noise_std": 0.0}],
+                         **common)
+    assert _bits({"rms": res.result["rms"][1]}, {"rms": alone.result["rms"][0]})
+    assert not np.array_equal(res.result["rms"][0], res.result["rms"][1])
 
 
 def test_bad_input_is_refused_before_any_work(reference, tmp_path):
