@@ -79,12 +79,29 @@ def _save(fig, path):
     return path
 
 
-def _plot_bands(ax, bands, x=None):
-    """Median lines with markers and a lo-hi band of the same colour; x defaults to 0, 1, ..."""
-    for label, (med, lo, hi) in bands.items():
-        xs = np.arange(med.size) if x is None else x
-        (line,) = ax.plot(xs, _um(med), marker="o", markersize=3, label=label)
-        ax.fill_between(xs, _um(lo), _um(hi), color=line.get_color(), alpha=0.25, linewidth=0)
+_STYLES = (("-", "o"), ("--", "s"), (":", "^"), ("-.", "D"))
+"""Line style and marker per curve, so curves that lie on top of each other stay apart."""
+
+
+def _plot_bands(ax, bands, x=None, start=0):
+    """Median lines (each its own colour, line style and marker) and a lo-hi band of the same
+    colour, from index ``start``; x defaults to 0, 1, ..."""
+    for i, (label, (med, lo, hi)) in enumerate(bands.items()):
+        xs = (np.arange(med.size) if x is None else x)[start:]
+        style, marker = _STYLES[i % len(_STYLES)]
+        (line,) = ax.plot(xs, _um(med[start:]), linestyle=style, marker=marker, markersize=3, label=label)
+        ax.fill_between(xs, _um(lo[start:]), _um(hi[start:]), color=line.get_color(), alpha=0.2, linewidth=0)
+
+
+def settled_from(curves, factor: float = 2.0) -> int:
+    """The first iteration ``k >= 1`` from which every curve stays within ``factor`` times
+    its final value: where a linear axis shows the converged values (1 if none settles)."""
+    k = 1
+    for v in curves:
+        v = np.asarray(v)
+        above = np.nonzero(v > factor * v[-1])[0]
+        k = max(k, int(above[-1]) + 1 if above.size else 1)
+    return int(min(k, max(len(np.asarray(v)) for v in curves) - 1))
 
 
 def _finish(ax, xlabel, ylabel, log=False):
@@ -100,16 +117,22 @@ def error_vs_iteration(path, curves, *, title):
     """Median rms error per iteration with a shaded lo-hi band, one curve per label.
 
     ``curves``: label -> {"median", "lo", "hi"}, each (K+1,) in metres; iteration 0 is the
-    initial input. Plotted in µm on a log axis; each curve gets its own colour.
+    initial input. Two panels in µm: every iteration on a log axis, and the settled
+    iterations (:func:`settled_from`) on a linear one, where gaps between converged curves
+    and the noise bands show; each curve has its own colour, line style and marker.
     """
     from matplotlib.ticker import MaxNLocator
 
     bands = _bands("curves", curves)
-    fig, (ax,) = _figure((7, 4.5))
-    _plot_bands(ax, bands)
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    _finish(ax, "iteration", "rms error (µm)", log=True)
-    ax.set_title(title)
+    start = settled_from([med for med, _, _ in bands.values()])
+    fig, axes = _figure((12, 4.5), 1, 2)
+    for ax, first, log in ((axes[0], 0, True), (axes[1], start, False)):
+        _plot_bands(ax, bands, start=first)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        _finish(ax, "iteration", "rms error (µm)", log=log)
+    axes[0].set_title("every iteration (log)")
+    axes[1].set_title(f"from iteration {start} (linear)")
+    fig.suptitle(title)
     return _save(fig, path)
 
 
@@ -152,12 +175,15 @@ def _offsets(target, band):
     return ends(p + band * normal), ends(p - band * normal)
 
 
-def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None):
-    """Target path, a ±band guide and trajectories in the x-y plane (mm): whole and detail.
+def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None, dt=None):
+    r"""Target path, a ±band guide and trajectories in the x-y plane (mm), whole and in
+    detail, and each trajectory's error norm :math:`\|y_k - \xi_k\|` per sample (µm, log,
+    with the band's width as a line).
 
     ``target``: (N, 2) metres; ``trajectories``: label -> (N, 2) metres. ``zoom``:
-    (x_center, y_center, half_width) in metres for the right panel; by default the target point
-    where the first trajectory deviates most, half-width 1 mm.
+    (x_center, y_center, half_width) in metres for the detail; by default ±0.1 mm around the
+    target point where the last trajectory deviates most (a corner, on the letter). ``dt``:
+    sample time in seconds for the error panel's axis (samples if ``None``).
     """
     from matplotlib.patches import Rectangle
 
@@ -169,24 +195,26 @@ def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None):
     band = float(_array("band", band, ()))
     if band <= 0:
         raise ValueError(f"band: must be positive, got {band}")
+    errors = {label: np.linalg.norm(xy - target, axis=1) for label, xy in trajs.items()}
     if zoom is None:
-        first = next(iter(trajs.values()))
-        worst = np.argmax(np.linalg.norm(first - target, axis=1))
-        zoom = (*target[worst], 1e-3)
+        worst = int(np.argmax(list(errors.values())[-1]))
+        zoom = (*target[worst], 1e-4)
     xc, yc, half = _array("zoom", zoom, (3,))
     if half <= 0:
         raise ValueError(f"zoom: half_width must be positive, got {half}")
+    if dt is not None and not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: must be positive, got {dt}")
     upper, lower = _offsets(target, band)
 
-    fig, axes = _figure((12, 6), 1, 2)
-    for ax in axes:
+    fig, axes = _figure((18, 6), 1, 3)
+    for ax in axes[:2]:
         ax.plot(*(1e3 * target.T), color="black", linewidth=0.8, label="target")
         ax.plot(
             *(1e3 * upper.T), "--", color="grey", linewidth=0.8, label=f"±{band * 1e6:g} µm band"
         )
         ax.plot(*(1e3 * lower.T), "--", color="grey", linewidth=0.8)
-        for label, xy in trajs.items():
-            ax.plot(*(1e3 * xy.T), linewidth=1, label=label)
+        for i, (label, xy) in enumerate(trajs.items()):
+            ax.plot(*(1e3 * xy.T), linestyle=_STYLES[i % len(_STYLES)][0], linewidth=1, label=label)
         ax.set_aspect("equal", adjustable="datalim" if ax is axes[0] else "box")
     axes[0].add_patch(
         Rectangle(
@@ -201,10 +229,18 @@ def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None):
     )
     axes[1].set_xlim(1e3 * (xc - half), 1e3 * (xc + half))
     axes[1].set_ylim(1e3 * (yc - half), 1e3 * (yc + half))
-    for ax, name in zip(axes, ("whole letter", "detail")):
+    for ax, name in zip(axes, ("whole path", f"detail, ±{half * 1e3:g} mm")):
         _finish(ax, "x (mm)", "y (mm)")
         ax.set_title(name)
     axes[1].get_legend().remove()
+    x = np.arange(target.shape[0]) * (1.0 if dt is None else dt)
+    for i, (label, e) in enumerate(errors.items()):
+        rms = float(np.sqrt(np.mean(e**2)))
+        axes[2].plot(x, _um(e), linestyle=_STYLES[i % len(_STYLES)][0], linewidth=1,
+                     label=f"{label} (rms {rms * 1e6:.1f} µm)")
+    axes[2].axhline(band * 1e6, color="grey", linestyle="--", linewidth=0.8, label=f"{band * 1e6:g} µm")
+    _finish(axes[2], "sample" if dt is None else "time (s)", "error norm ‖y − ξ‖ (µm)", log=True)
+    axes[2].set_title("error norm per sample")
     fig.suptitle(title)
     return _save(fig, path)
 
@@ -212,19 +248,26 @@ def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None):
 def normalised_vs_iteration(path, curves, *, title):
     """rms error normalised by its iteration-0 value, one curve per label (e.g. "c = 0.2").
 
-    ``curves``: label -> (K+1,) dimensionless arrays. Log y axis.
+    ``curves``: label -> (K+1,) dimensionless arrays. Every iteration on a log axis, the
+    settled ones on a linear axis.
     """
     from matplotlib.ticker import MaxNLocator
 
     items = [
         (label, _array(f"curves[{label!r}]", v, (None,))) for label, v in _curves("curves", curves)
     ]
-    fig, (ax,) = _figure((7, 4.5))
-    for label, v in items:
-        ax.plot(np.arange(v.size), v, marker="o", markersize=3, label=label)
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    _finish(ax, "iteration", "rms / rms at iteration 0", log=True)
-    ax.set_title(title)
+    start = settled_from([v for _, v in items])
+    fig, axes = _figure((12, 4.5), 1, 2)
+    for ax, first, log in ((axes[0], 0, True), (axes[1], start, False)):
+        for i, (label, v) in enumerate(items):
+            style, marker = _STYLES[i % len(_STYLES)]
+            ax.plot(np.arange(v.size)[first:], v[first:], linestyle=style, marker=marker, markersize=3,
+                    label=label)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        _finish(ax, "iteration", "rms / rms at iteration 0", log=log)
+    axes[0].set_title("every iteration (log)")
+    axes[1].set_title(f"from iteration {start} (linear)")
+    fig.suptitle(title)
     return _save(fig, path)
 
 
@@ -232,14 +275,14 @@ def rms_vs_c(path, c, at, *, title):
     """rms error (median with lo-hi band) against the step-size exponent c.
 
     ``c``: (C,) exponents; ``at``: label -> {"median", "lo", "hi"}, each (C,) in metres, e.g.
-    "after 10 iterations". Points are drawn in increasing c.
+    "after 10 iterations". Points are drawn in increasing c, on a linear axis.
     """
     c = _array("c", c, (None,))
     bands = _bands("at", at, c.size)
     order = np.argsort(c)
     fig, (ax,) = _figure((7, 4.5))
     _plot_bands(ax, {k: tuple(a[order] for a in v) for k, v in bands.items()}, c[order])
-    _finish(ax, "step-size exponent c (η_k = η0 k^-c)", "rms error (µm)", log=True)
+    _finish(ax, "step-size exponent c (η_k = η0 k^-c)", "rms error (µm)")
     ax.set_title(title)
     return _save(fig, path)
 

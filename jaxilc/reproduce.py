@@ -83,15 +83,17 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     k_first, k_last = min(10, K), K
 
     truth_jit = jax.jit(truth)
+    regime = (f"η0 = {settings.eta0:g}, noise σ = {settings.noise_std * 1e6:g} µm, R = {settings.realizations}, "
+              f"truth {settings.truth.upper()}")
     studies = {}
     curves_xi = {name: _band(runs["init_xi", name, "constant_velocity"].summary) for name in models}
     plots.error_vs_iteration(out / FIGURES[0], curves_xi,
-                             title=f"constant-velocity initialisation, c = {settings.c}, truth {settings.truth.upper()}")
+                             title=f"constant-velocity initialisation, c = {settings.c:g}; {regime}")
     studies["error_vs_iteration_init_xi"] = {name: _band_um(b) for name, b in curves_xi.items()}
 
     curves_inits = {f"{name}, {kind.replace('_', '-')}": _band(runs["inits", name, kind].summary)
                     for name in models for kind in ("time_optimal", "refined")}
-    plots.error_vs_iteration(out / FIGURES[1], curves_inits, title=f"time-optimal and refined initialisations, c = {settings.c}")
+    plots.error_vs_iteration(out / FIGURES[1], curves_inits, title=f"time-optimal and refined initialisations, c = {settings.c:g}; {regime}")
     studies["error_vs_iteration_inits"] = {label: _band_um(b) for label, b in curves_inits.items()}
 
     t = np.arange(problem.n_samples) * problem.dt
@@ -102,13 +104,15 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
         after[name] = np.asarray(truth_jit(u[k_after]))
         after_err = after[name] - xi
         plots.deviation_vs_time(out / figure, t, before_err, after_err, after_label=f"after {k_after} iterations",
-                                title=f"output error before and after {k_after} iterations, {name} derivatives")
+                                title=f"output error before and after {k_after} iterations, {name} derivatives, "
+                                f"realization 0; c = {settings.c:g}; {regime}")
         studies[figure[:-4]] = {"t_s": np.round(t, 6).tolist(), "before_um": _um(before_err), "after_um": _um(after_err),
                                 "rms_before_um": float(problem.rms(before_err + xi)) * 1e6,
                                 "rms_after_um": float(problem.rms(after_err + xi)) * 1e6, "after_iterations": k_after}
     initial_output = np.asarray(truth_jit(inits["constant_velocity"]))
     trajectories = {"before ILC": initial_output, **{f"after {k_after} iterations, {n}": after[n] for n in models}}
-    plots.xy_detail(out / FIGURES[4], xi, trajectories, band=20e-6, title=f"before and after {k_after} iterations")
+    plots.xy_detail(out / FIGURES[4], xi, trajectories, band=20e-6, dt=problem.dt,
+                    title=f"before and after {k_after} iterations, realization 0; c = {settings.c:g}; {regime}")
     studies["xy_detail"] = {"target_mm": np.round(xi * 1e3, 7).tolist(),
                             **{label: np.round(v * 1e3, 7).tolist() for label, v in trajectories.items()}}
 
@@ -116,14 +120,15 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     rms = grid.result.rms  # (C, R, K+1)
     normalised = {f"c = {c:.1f}": np.median(rms[i] / rms[i, :, :1], axis=0)
                   for i, c in enumerate(grid.values) if any(np.isclose(c, COMPARE_C))}
-    plots.normalised_vs_iteration(out / FIGURES[5], normalised, title="LM, time-optimal initialisation")
+    plots.normalised_vs_iteration(out / FIGURES[5], normalised,
+                                  title=f"median over realizations, LM, time-optimal initialisation; {regime}")
     studies["normalised_vs_iteration"] = {label: np.round(v, 8).tolist() for label, v in normalised.items()}
 
     in_grid = np.array([any(np.isclose(c, settings.c_grid)) for c in grid.values])
     c_vals = grid.values[in_grid]
     at = {f"after {k} iterations": {"median": grid.summary.median[in_grid, k], "lo": grid.summary.q05[in_grid, k],
                                     "hi": grid.summary.q95[in_grid, k]} for k in sorted({k_first, k_last})}
-    plots.rms_vs_c(out / FIGURES[6], c_vals, at, title="LM, time-optimal initialisation")
+    plots.rms_vs_c(out / FIGURES[6], c_vals, at, title=f"LM, time-optimal initialisation; {regime}")
     studies["rms_vs_c"] = {"c": c_vals.tolist(), **{label: _band_um(b) for label, b in at.items()}}
 
     finals = {"constant_velocity": curves_xi["LM"]["median"][-1],

@@ -139,3 +139,11 @@ def test_bad_input_names_the_argument(tmp_path):
         with pytest.raises(ValueError, match=name):
             call()
     assert not list(tmp_path.iterdir())
+
+
+def test_the_linear_panel_starts_where_every_curve_has_settled():
+    k = np.arange(11)
+    assert plots.settled_from([1 + 10 * 0.5**k]) == 4  # 1 + 10/2^4 = 1.6 < 2, 1 + 10/8 = 2.25 > 2
+    assert plots.settled_from([1 + 10 * 0.5**k, 1 + 0.5**k]) == 4  # the slowest decides
+    assert plots.settled_from([np.ones(11)]) == 1  # settled at once: still from 1 (0 is the start)
+    assert plots.settled_from([10.0 ** -k]) == 10  # never settles: the last iteration

@@ -86,16 +86,28 @@ def test_the_simulator_plays_the_machine_of_a_study():
 def test_findings_follow_the_figures():
     K = np.arange(11)
     fast, slow = 1e-4 * (0.5 ** K + 0.2), 1e-4 * (0.8 ** K + 0.25)
-    curves = {"LM": {"median": fast}, "NL1": {"median": slow}}
+    band = lambda m, w=0.05: {"median": m, "lo": (1 - w) * m, "hi": (1 + w) * m}
+    curves = {"LM": band(fast), "NL1": band(slow)}
     finals = {"constant_velocity": 2.0e-5, "time_optimal": 3.0e-5, "refined": 2.1e-5}
     spreads = {"constant_velocity": (1.9e-5, 2.1e-5), "time_optimal": (2.9e-5, 3.1e-5), "refined": (2e-5, 2.2e-5)}
     grid = {"c": [0.1, 0.5, 1.0], "first": [1.0, 1.01, 3.0], "last": [1.5, 1.0, 2.0], "k_first": 10, "k_last": 50}
     found = {f["finding"]: f["reproduced"] for f in stage.findings(curves, finals, spreads, grid)}
     assert list(found.values()) == [True, True, True, True, True]
     # the other way round: NL1 lower and faster, initialisations alike, mid c slow
-    curves = {"LM": {"median": slow}, "NL1": {"median": fast}}
+    curves = {"LM": band(slow), "NL1": band(fast)}
     finals = dict.fromkeys(finals, 2.0e-5)
     spreads = dict.fromkeys(spreads, (1.9e-5, 2.1e-5))
     grid = grid | {"first": [1.0, 2.0, 3.0], "last": [1.0, 1.0, 2.0]}
     found = [f["reproduced"] for f in stage.findings(curves, finals, spreads, grid)]
     assert found == [True, False, False, False, False]
+    # lower, but not by a material margin, or with bands that overlap; faster by one iteration only
+    lower = {"LM": band(0.98 * slow, 0.001), "NL1": band(slow, 0.001)}
+    wide = {"LM": band(0.9 * slow, 0.2), "NL1": band(slow, 0.2)}
+    for curves in (lower, wide):
+        assert stage.findings(curves, finals, spreads, grid)[1]["reproduced"] is False
+    assert stage.findings({"LM": band(0.9 * slow, 0.001), "NL1": band(slow, 0.001)}, finals, spreads,
+                          grid)[1]["reproduced"] is True
+    one_earlier = {"LM": band(np.r_[fast[1:], fast[-1]]), "NL1": band(fast)}  # there at 6 and 7
+    two_earlier = {"LM": band(np.r_[fast[2:], fast[-1], fast[-1]]), "NL1": band(fast)}
+    assert stage.findings(one_earlier, finals, spreads, grid)[2]["reproduced"] is False
+    assert stage.findings(two_earlier, finals, spreads, grid)[2]["reproduced"] is True

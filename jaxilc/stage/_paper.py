@@ -20,6 +20,8 @@ from jaxilc._study import NOISE_STD
 TRUTHS = ("nl2", "stage")
 COMPARE_C = (0.2, 0.5, 0.9)  #: the exponents of the normalised-error figure
 AFTER = 20  #: iterations of the before/after figures
+LEVEL_MARGIN = 0.05  #: a lower final error counts when it is lower by this fraction, bands apart
+SPEED_MARGIN = 2  #: faster counts when it gets within 5 % of the final value this many iterations earlier
 
 
 class Settings(NamedTuple):
@@ -64,20 +66,26 @@ def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: 
     ``k_last`` iterations for each ``c``."""
     lm, nl1 = curves_xi["LM"]["median"], curves_xi["NL1"]["median"]
     ratio = max(lm[-1], nl1[-1]) / min(lm[-1], nl1[-1])
+    lower_by = 1 - lm[-1] / nl1[-1]
+    apart = curves_xi["LM"]["hi"][-1] < curves_xi["NL1"]["lo"][-1]
     near = 1.05 * min(lm[-1], nl1[-1])
     reach = {name: int(np.argmax(c <= near)) if np.any(c <= near) else None for name, c in (("LM", lm), ("NL1", nl1))}
-    faster = reach["LM"] is not None and (reach["NL1"] is None or reach["LM"] < reach["NL1"])
+    faster = reach["LM"] is not None and (reach["NL1"] is None or reach["LM"] + SPEED_MARGIN <= reach["NL1"])
     findings = [
         {"finding": "LM and NL1 derivatives converge to the same order of magnitude",
          "reproduced": bool(ratio < 10),
          "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um, NL1 {nl1[-1] * 1e6:.2f} um (ratio {ratio:.2f})"},
         {"finding": "LM converges to a lower error than NL1",
-         "reproduced": bool(lm[-1] < nl1[-1]),
-         "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um vs NL1 {nl1[-1] * 1e6:.2f} um"},
+         "reproduced": bool(lower_by >= LEVEL_MARGIN and apart),
+         "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um vs NL1 {nl1[-1] * 1e6:.2f} um: LM lower by "
+         f"{100 * lower_by:.1f} % (reproduced from {100 * LEVEL_MARGIN:.0f} % with the 5-95 % bands apart); the "
+         f"bands {'do not overlap' if apart else 'overlap'} (LM up to {curves_xi['LM']['hi'][-1] * 1e6:.2f}, NL1 "
+         f"from {curves_xi['NL1']['lo'][-1] * 1e6:.2f} um)"},
         {"finding": "LM converges faster than NL1",
          "reproduced": bool(faster),
          "evidence": f"iterations until the median rms is within 5 % of the better final value ({near * 1e6:.2f} um): "
-         f"LM {reach['LM']}, NL1 {reach['NL1']} (None: never)"},
+         f"LM {reach['LM']}, NL1 {reach['NL1']} (None: never; reproduced when LM gets there {SPEED_MARGIN} or more "
+         "iterations earlier)"},
     ]
     finals = dict(finals_by_init)
     lo_name, hi_name = min(finals, key=finals.get), max(finals, key=finals.get)
