@@ -182,7 +182,8 @@ def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None, dt=No
 
     ``target``: (N, 2) metres; ``trajectories``: label -> (N, 2) metres. ``zoom``:
     (x_center, y_center, half_width) in metres for the detail; by default ±0.1 mm around the
-    target point where the last trajectory deviates most (a corner, on the letter). ``dt``:
+    target point where the last trajectory deviates most (a corner, on the letter), widened
+    to 1.25 times that deviation where it is larger, so the trajectory stays in view. ``dt``:
     sample time in seconds for the error panel's axis (samples if ``None``).
     """
     from matplotlib.patches import Rectangle
@@ -197,8 +198,9 @@ def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None, dt=No
         raise ValueError(f"band: must be positive, got {band}")
     errors = {label: np.linalg.norm(xy - target, axis=1) for label, xy in trajs.items()}
     if zoom is None:
-        worst = int(np.argmax(list(errors.values())[-1]))
-        zoom = (*target[worst], 1e-4)
+        last = list(errors.values())[-1]
+        worst = int(np.argmax(last))
+        zoom = (*target[worst], max(1e-4, 1.25 * float(last[worst])))
     xc, yc, half = _array("zoom", zoom, (3,))
     if half <= 0:
         raise ValueError(f"zoom: half_width must be positive, got {half}")
@@ -229,7 +231,7 @@ def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None, dt=No
     )
     axes[1].set_xlim(1e3 * (xc - half), 1e3 * (xc + half))
     axes[1].set_ylim(1e3 * (yc - half), 1e3 * (yc + half))
-    for ax, name in zip(axes, ("whole path", f"detail, ±{half * 1e3:g} mm")):
+    for ax, name in zip(axes, ("whole path", f"detail, ±{half * 1e3:.2g} mm")):
         _finish(ax, "x (mm)", "y (mm)")
         ax.set_title(name)
     axes[1].get_legend().remove()
