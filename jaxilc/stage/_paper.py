@@ -67,7 +67,8 @@ def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: 
     lm, nl1 = curves_xi["LM"]["median"], curves_xi["NL1"]["median"]
     ratio = max(lm[-1], nl1[-1]) / min(lm[-1], nl1[-1])
     lower_by = 1 - lm[-1] / nl1[-1]
-    apart = curves_xi["LM"]["hi"][-1] < curves_xi["NL1"]["lo"][-1]
+    (lm_lo, lm_hi), (nl1_lo, nl1_hi) = ((curves_xi[n]["lo"][-1], curves_xi[n]["hi"][-1]) for n in ("LM", "NL1"))
+    apart = lm_hi < nl1_lo or nl1_hi < lm_lo
     near = 1.05 * min(lm[-1], nl1[-1])
     reach = {name: int(np.argmax(c <= near)) if np.any(c <= near) else None for name, c in (("LM", lm), ("NL1", nl1))}
     faster = reach["LM"] is not None and (reach["NL1"] is None or reach["LM"] + SPEED_MARGIN <= reach["NL1"])
@@ -76,11 +77,12 @@ def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: 
          "reproduced": bool(ratio < 10),
          "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um, NL1 {nl1[-1] * 1e6:.2f} um (ratio {ratio:.2f})"},
         {"finding": "LM converges to a lower error than NL1",
-         "reproduced": bool(lower_by >= LEVEL_MARGIN and apart),
-         "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um vs NL1 {nl1[-1] * 1e6:.2f} um: LM lower by "
-         f"{100 * lower_by:.1f} % (reproduced from {100 * LEVEL_MARGIN:.0f} % with the 5-95 % bands apart); the "
-         f"bands {'do not overlap' if apart else 'overlap'} (LM up to {curves_xi['LM']['hi'][-1] * 1e6:.2f}, NL1 "
-         f"from {curves_xi['NL1']['lo'][-1] * 1e6:.2f} um)"},
+         "reproduced": bool(lower_by >= LEVEL_MARGIN and lm_hi < nl1_lo),
+         "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um vs NL1 {nl1[-1] * 1e6:.2f} um: LM "
+         f"{'lower' if lower_by >= 0 else 'higher'} by {abs(100 * lower_by):.1f} % (reproduced when lower by "
+         f"{100 * LEVEL_MARGIN:.0f} % or more with the 5-95 % bands apart); the bands "
+         f"{'do not overlap' if apart else 'overlap'} (LM {lm_lo * 1e6:.2f}-{lm_hi * 1e6:.2f}, NL1 "
+         f"{nl1_lo * 1e6:.2f}-{nl1_hi * 1e6:.2f} um)"},
         {"finding": "LM converges faster than NL1",
          "reproduced": bool(faster),
          "evidence": f"iterations until the median rms is within 5 % of the better final value ({near * 1e6:.2f} um): "
