@@ -61,7 +61,8 @@ class SweepResult(NamedTuple):
     """A finished sweep. ``configs``: one dict per configuration, swept key → label (a number,
     or the name of a policy, plant or initial input); ``result``: dict field → array with
     leading axes ``(C, R)`` (configuration, realization), the fields of ``keep``;
-    ``summary``: :class:`RMSSummary` of the rms, each ``(C, K+1)``; ``folder``: where it lies."""
+    ``summary``: :class:`RMSSummary` of the rms, each ``(C, K+1)`` (``None`` when ``rms`` is
+    not kept); ``folder``: where it lies."""
 
     configs: list
     result: dict
