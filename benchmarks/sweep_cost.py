@@ -9,9 +9,10 @@ Run: ``python benchmarks/sweep_cost.py [--repeats R] [--realizations R]``
    process, and on a local Dask cluster of 1 worker × 1 thread and of 2 workers × 1 thread.
    Each figure is the wall time of a whole call, compile included (what a user pays once per
    sweep; a Dask worker compiles each sweep's program again), then, for study and the
-   in-process sweep, the median of ``--repeats`` compiled repeats. Workloads: the letter
-   (``jaxilc.stage``, N = 314, NL2 as the machine, LM derivatives) and the rounded square of
-   ``bench_qp.py`` (nonlinear servo model and plant), a task the sweep was not written around.
+   in-process sweep, the median of ``--repeats`` compiled repeats. Workloads (``tune_cost.py``'s):
+   the letter (``jaxilc.stage``, N = 314, NL2 as the machine) with LM and with NL1 derivatives,
+   and the rounded square of ``bench_qp.py`` (nonlinear servo model and plant), a task the
+   sweep was not written around.
 """
 
 from __future__ import annotations
@@ -26,8 +27,6 @@ import jax
 import numpy as np
 
 import jaxilc
-from jaxilc import stage
-from jaxilc.demo import servo_plant
 
 
 def _noop(x):
@@ -71,21 +70,6 @@ def engines():
     ray.shutdown()
     print(f"{'Ray (local)':22s} start {start:6.2f} s  task round trip {statistics.median(trips) * 1e3:6.1f} ms"
           f"  shut-down {time.perf_counter() - t0:5.2f} s")
-
-
-def workloads():
-    from bench_qp import rounded_square
-
-    yield "letter, LM derivatives", jaxilc.SQPILC(
-        stage.problem(), stage.load_model("lm"), step_size=jaxilc.power_decay(0.9, 0.5),
-        jacobian=stage.load_jacobian("lm"), constant_jacobian=True), stage.load_model("nl2"), \
-        stage.initial_input("time_optimal")
-    target = rounded_square(314)
-    square = jaxilc.TrackingProblem(target, stage.DT, Qa=1e6, Ra=1e-4, v_max=2.0, a_max=5.0, j_max=3000.0,
-                                    workspace=(-0.01, 0.01))
-    yield "square, nonlinear servo", jaxilc.SQPILC(
-        square, servo_plant(stage.DT, friction=0.3, coupling=0.01), step_size=jaxilc.power_decay(0.9, 0.5)), \
-        servo_plant(stage.DT), target
 
 
 def timed(fn):
@@ -138,6 +122,8 @@ def main():
     print(f"{'workload':26s} {'study':>14s} {'sweep':>14s} {'dask 1x1':>9s} {'dask 2x1':>9s}"
           f"  (first call / compiled median)")
     tmp = Path(tempfile.mkdtemp())
+    from tune_cost import workloads  # the same three workloads as the tuning benchmark
+
     for w, (name, policy, plant, u0) in enumerate(workloads()):
         print(f"{name:26s} {bench(tmp / str(w), policy, plant, u0, cs, R, K, args.repeats)}")
     print("\nsweep/study (compiled) is the cost of chunking and files; a Dask figure includes starting")

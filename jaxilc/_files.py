@@ -7,6 +7,8 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "wb"):
@@ -52,3 +54,9 @@ def check_writable_folder(folder: Path, name: str) -> None:
             pass
     except OSError as err:
         raise ValueError(f"{name} {folder} is not writable: {err}") from err
+
+
+def atomic_savez(path, arrays: dict) -> None:
+    """``np.savez`` of ``arrays`` (name -> array) to ``path`` through :func:`atomic_write`."""
+    with atomic_write(path) as f:
+        np.savez(f, **arrays)

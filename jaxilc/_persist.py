@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import io
 import json
 import re
 import types
@@ -23,7 +22,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from jaxilc._files import atomic_write
+from jaxilc._files import atomic_savez
 from jaxilc._policy import Policy
 
 FORMAT = "jaxilc-state"
@@ -177,10 +176,7 @@ def save_state(path, policy: Policy, state, metadata: dict | None = None) -> Non
             "policy": policy_summary(policy), "input_shape": list(np.shape(policy.input(state))),
             "structure": _ADDRESS.sub("", str(treedef)), "leaves": leaves, "metadata": user}
     arrays[_META] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    with atomic_write(path) as f:
-        f.write(buffer.getvalue())
+    atomic_savez(path, arrays)
 
 
 def load_state(path, policy: Policy) -> SavedState:

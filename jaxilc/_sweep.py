@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import io
 import itertools
 import json
 import os
@@ -37,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxilc._checks import as_array, check_int
-from jaxilc._files import atomic_write, check_writable_folder
+from jaxilc._files import atomic_savez, atomic_write, check_writable_folder
 from jaxilc._persist import digest
 from jaxilc._policy import Policy
 from jaxilc._run import ILCResult, check_run, run_loop
@@ -491,7 +490,7 @@ def _write_json(path: Path, data) -> None:
 def _read_manifest(out: Path):
     path = out / MANIFEST
     if not path.exists():
-        if any(p.name != ".write-test" for p in out.iterdir()):
+        if any(out.iterdir()):
             raise ValueError(f"out {out} is not empty and holds no sweep ({MANIFEST} missing): choose another folder")
         return None
     try:
@@ -542,10 +541,7 @@ def _write_chunk(out: Path, index: int, plan, result) -> None:
     arrays["env"] = np.frombuffer(json.dumps(result["env"]).encode(), np.uint8)
     body = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays.values())).hexdigest()
     arrays["checksum"] = np.frombuffer(body.encode(), np.uint8)
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    with atomic_write(_chunk_path(out, index)) as f:
-        f.write(buffer.getvalue())
+    atomic_savez(_chunk_path(out, index), arrays)
 
 
 def _read_chunk(path: Path) -> dict:
@@ -585,10 +581,7 @@ def _assemble(out: Path) -> SweepResult:
                       "core count): their bits may differ from a run on one machine", stacklevel=3)
     summary = summarize(result["rms"]) if "rms" in result else None
     if not (out / RESULTS).exists():
-        buffer = io.BytesIO()
-        np.savez(buffer, **result)
-        with atomic_write(out / RESULTS) as f:
-            f.write(buffer.getvalue())
+        atomic_savez(out / RESULTS, result)
         if summary is not None:
             _write_summary(out / SUMMARY, manifest, result, summary)
     return SweepResult(manifest["configs"], result, summary, out)
