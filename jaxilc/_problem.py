@@ -67,7 +67,9 @@ class TrackingProblem:
         Ra: input-acceleration weight: scalar, per-input-axis ``(m_u,)`` or ``(m_u, m_u)``.
         v_max, a_max, j_max: limits on :math:`|\partial u|, |\partial^2 u|, |\partial^3 u|`;
             ``None`` (absent), a scalar or per input axis; ``inf`` entries leave an axis free.
-        workspace: ``(lower, upper)`` box on every output sample, each scalar or ``(m,)``.
+        workspace: ``(lower, upper)`` box on the output samples, each a scalar or ``(m,)``
+            (the same box for every sample) or ``(N, m)`` (a box per sample: a tube around
+            a path, e.g. ``(target - d, target + d)``).
 
     Examples:
         >>> import jax.numpy as jnp
@@ -124,15 +126,20 @@ class TrackingProblem:
         m = target.shape[1]
         bounds = []
         for name, b in (("workspace lower", lower), ("workspace upper", upper)):
-            b = as_array(b, name, ndim=(0, 1), allow_inf=True)
+            b = as_array(b, name, ndim=(0, 1, 2), allow_inf=True)
             if b.ndim == 1 and b.shape[0] != m:
                 raise ValueError(f"{name} has {b.shape[0]} axes but target has {m}")
-            bounds.append(jnp.broadcast_to(b, (m,)))
+            if b.ndim == 2 and b.shape != target.shape:
+                raise ValueError(f"{name} has shape {b.shape}: a bound per sample needs the target's {target.shape}")
+            bounds.append(b if b.ndim == 2 else jnp.broadcast_to(b, (m,)))
+        if bounds[0].ndim != bounds[1].ndim:
+            bounds = [jnp.broadcast_to(b, target.shape) for b in bounds]
         lower, upper = bounds
         if is_concrete((lower, upper, target)):
             lo, hi, xi = np.asarray(lower), np.asarray(upper), np.asarray(target)
             if np.any(lo >= hi):
-                raise ValueError(f"workspace is empty or inverted: lower {lo} >= upper {hi}")
+                where = "" if lo.ndim == 1 else f" at sample {int(np.argmax(np.any(lo >= hi, axis=1)))}"
+                raise ValueError(f"workspace is empty or inverted{where}: lower >= upper")
             outside = np.any((xi < lo) | (xi > hi), axis=1)
             if outside.any():
                 i = int(np.argmax(outside))
@@ -231,8 +238,8 @@ class TrackingProblem:
         for order, lim in self.limits():
             worst.append(jnp.max(jnp.abs(self.difference(u, order)) - lim))
         if p is not None and self.workspace is not None:
-            lower, upper = self.workspace
-            worst.append(jnp.max(jnp.maximum(lower[None] - p, p - upper[None])))
+            lower, upper = (jnp.broadcast_to(b, p.shape) for b in self.workspace)
+            worst.append(jnp.max(jnp.maximum(lower - p, p - upper)))
         return jnp.max(jnp.stack(worst))
 
 

@@ -94,9 +94,9 @@ def _workspace_bounds(problem: TrackingProblem, ref: jax.Array):
     """Workspace ``W - ref`` on flat outputs; ``None`` when no workspace is set."""
     if problem.workspace is None:
         return None
-    lower, upper = problem.workspace
-    N = problem.n_samples
-    return (jnp.tile(lower, N) - ref.ravel(), jnp.tile(upper, N) - ref.ravel())
+    shape = (problem.n_samples, problem.n_outputs)
+    lower, upper = (jnp.broadcast_to(b, shape).ravel() for b in problem.workspace)
+    return (lower - ref.ravel(), upper - ref.ravel())
 
 
 def build_full(problem, u, p, y, F, R) -> QP:

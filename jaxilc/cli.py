@@ -26,12 +26,18 @@ def _add_reproduce(sub) -> None:
                    help="the machine: the NL2 model as in the paper (default) or the physics simulator 'stage'")
     p.add_argument("--noise-std", type=float, default=FULL.noise_std,
                    help=f"measurement noise std per sample and axis, metres (default {FULL.noise_std:g})")
+    p.add_argument("--eta0", type=float, default=FULL.eta0,
+                   help=f"first step size eta0 of every schedule, eta_k = eta0 k^-c (default {FULL.eta0:g})")
     p.add_argument("--c", type=float, default=FULL.c,
                    help=f"step-size exponent of the comparison studies, eta_k = eta0 k^-c (default {FULL.c})")
     p.add_argument("--c-grid", type=float, nargs="+", default=None,
                    help=f"exponents of the rms-vs-c figure (default {' '.join(map(str, FULL.c_grid))}, "
                    f"--quick {' '.join(map(str, QUICK.c_grid))})")
     p.add_argument("--seed", type=int, default=FULL.seed, help=f"noise seed (default {FULL.seed})")
+    p.add_argument("--scale", type=float, default=FULL.scale,
+                   help=f"the letter's size relative to 9 x 15 mm (default {FULL.scale:g})")
+    p.add_argument("--rounding", type=float, default=FULL.rounding,
+                   help=f"the letter's corner rounding, samples of a Gaussian (default {FULL.rounding:g})")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
 
 
@@ -44,7 +50,8 @@ def _reproduce(args, parser) -> None:
     settings = base._replace(
         realizations=base.realizations if args.realizations is None else args.realizations,
         iterations=base.iterations if args.iterations is None else args.iterations,
-        truth=args.truth, noise_std=args.noise_std, c=args.c, seed=args.seed,
+        truth=args.truth, noise_std=args.noise_std, eta0=args.eta0, c=args.c, seed=args.seed,
+        scale=args.scale, rounding=args.rounding,
         c_grid=tuple(args.c_grid) if args.c_grid else base.c_grid)
     try:
         rep.check_settings(settings)

@@ -156,7 +156,8 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
 
 def print_summary(results: dict) -> None:
     """The table a user reads at the end of a run."""
-    print("\nprediction error sigma (um):", ", ".join(f"{k.upper()} {v:.2f}" for k, v in results["sigma_um"].items()))
+    print("\nprediction error sigma (um), trained / held-out families:",
+          ", ".join(f"{k.upper()} {v['trained']:.2f} / {v['held_out']:.2f}" for k, v in results["sigma_um"].items()))
     print("initial rms (um):", ", ".join(f"{k} {v:.1f}" for k, v in results["initial_rms_um"].items()))
     xi = results["studies"]["error_vs_iteration_init_xi"]
     print(f"\n{'derivatives':12s} {'rms at 0':>10s} {'final median':>13s} {'5-95 %':>19s}")

@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxilc
 from jaxilc._problem import difference_matrix
@@ -73,3 +74,32 @@ def test_constraint_violation(linear_system):
     # a 1 mm step in one sample: |du/dt| = 0.1 m/s is within v_max, the acceleration is not
     np.testing.assert_allclose(problem.constraint_violation(rest.at[5, 0].set(1e-3)), 1e-3 / 0.01**3 * 3 - 100.0)
     assert float(problem.constraint_violation(rest, rest.at[3, 1].set(0.05))) == 0.05 - 0.03
+
+
+def test_workspace_per_sample_is_a_tube_the_solution_stays_in():
+    # a box per sample (a tube around the target): the QP's bounds follow it sample by
+    # sample, a one-step solve on a linear plant lands inside it, and the checks name the shape
+    import jaxilc
+
+    N = 40
+    t = jnp.linspace(0.0, 1.0, N)
+    target = jnp.stack([jnp.sin(3 * t), jnp.cos(2 * t)], axis=1)
+    d = 0.05 * (1.0 + t)[:, None] * jnp.ones((1, 2))
+    prob = jaxilc.TrackingProblem(target, 0.05, Qa=0.0, Ra=1.0, a_max=5.0, workspace=(target - d, target + d))
+    assert prob.workspace[0].shape == (N, 2)
+    plant = lambda u: 0.5 * u
+    policy = jaxilc.SQPILC(prob, plant, step_size=1.0, solver="proxsuite")
+    res = jaxilc.run(policy, plant, 2.0 * target, 2)
+    y = np.asarray(plant(res.u[-1]))
+    assert np.all(np.abs(y - np.asarray(target)) <= np.asarray(d) + 1e-6)
+    assert np.abs(y - np.asarray(target)).max() > 0.5 * float(d.min())  # the tube binds somewhere
+    assert float(prob.constraint_violation(res.u[-1], jnp.asarray(y))) <= 1e-6
+    # the same per-sample box everywhere equals the (m,) box
+    same = jaxilc.TrackingProblem(target, 0.05, workspace=(jnp.full((N, 2), -3.0), jnp.full((N, 2), 3.0)))
+    box = jaxilc.TrackingProblem(target, 0.05, workspace=(-3.0, 3.0))
+    u = 0.9 * target
+    np.testing.assert_allclose(same.constraint_violation(u, 4 * u), box.constraint_violation(u, 4 * u))
+    with pytest.raises(ValueError, match=r"workspace lower has shape \(3, 2\)"):
+        jaxilc.TrackingProblem(target, 0.05, workspace=(jnp.zeros((3, 2)), 1.0))
+    with pytest.raises(ValueError, match="inverted at sample 0"):
+        jaxilc.TrackingProblem(target, 0.05, workspace=(target + d, target - d))

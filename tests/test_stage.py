@@ -41,7 +41,7 @@ def test_letter_r_corners_make_the_limits_bind():
 
 
 def test_simulator_shapes_determinism_and_error_scale(plant):
-    xi = stage.letter_r()
+    xi = stage.target()
     y1, y2 = plant(xi), plant(xi)
     assert y1.shape == (314, 2)
     np.testing.assert_array_equal(y1, y2)
@@ -50,10 +50,18 @@ def test_simulator_shapes_determinism_and_error_scale(plant):
     assert 20e-6 < np.sqrt(np.mean(err**2)) < 1e-3
 
 
-def test_simulator_tracks_small_slow_moves_well(plant):
+def test_simulator_removes_friction_in_steady_motion_but_not_at_reversals(plant):
+    # a slow ramp out and back: in steady motion the integrators cancel friction (and
+    # viscous drag), so the tip settles onto the reference; each reversal leaves a
+    # transient of the order of the friction over the loop's stiffness, F_c / (K_p K_v)
     t = np.arange(800) * stage.DT
-    u = jnp.asarray(np.stack([1e-3 * np.sin(np.pi * t), 1e-3 * np.cos(np.pi * t)], 1))  # about the centre
-    assert float(jnp.abs(plant(u) - u).max()) < 0.05e-3  # within 5% of the 1 mm amplitude
+    ramp = np.minimum(t, 2.0 - t) * 5e-3  # 5 mm/s out for 1 s, then back
+    u = jnp.asarray(np.stack([ramp - 2.5e-3, 0.5 * ramp], 1))
+    err = np.abs(np.asarray(plant(u) - u))
+    assert err[330:395].max() < 5e-6  # steady motion, the reversal at sample 400 still ahead
+    p = stage.StageParams()
+    stiffness = p.kp[0] * p.kv[0]
+    assert 0.1 * p.coulomb[0] / stiffness < err[400:480, 0].max() < 3 * p.stiction[0] / stiffness
 
 
 def test_simulator_at_rest_shows_exactly_the_guideway_bow(plant):
@@ -63,7 +71,7 @@ def test_simulator_at_rest_shows_exactly_the_guideway_bow(plant):
     rest = jnp.full((400, 2), 2e-3)
     bow = jnp.asarray(0.5 * np.array([p.bow[1], p.bow[0]]) * 2e-3**2)[None, :]
     y = plant(rest)
-    assert float(jnp.abs(y - rest - bow).max()) < 5e-6
+    assert float(jnp.abs(y - rest - bow).max()) < 10e-6
     np.testing.assert_allclose(y[-50:] - rest[-50:], np.broadcast_to(bow, (50, 2)), rtol=0, atol=1e-8)
     flat = jax.jit(stage.simulator(p._replace(bow=(0.0, 0.0))))
     assert float(jnp.abs(flat(rest)[-50:] - rest[-50:]).max()) < 1e-8

@@ -8,8 +8,10 @@ optional ``base`` model (e.g. the input itself, or a linear model):
 
     y(t) = \mathrm{base}(u)(t) + \mathrm{MLP}\big(u(t) - u(t-1), \dots, u(t) - u(t-W+1),\; u(t)\big)
 
-(``u(t < 0) = u(0)``, the system at rest before the trial), LeakyReLU hidden layers. An
-input change older than ``window`` samples cannot move the MLP's term.
+(``u(t < 0) = u(0)``, the system at rest before the trial), LeakyReLU hidden layers and a
+linear path from the features to the output beside them (a shortcut: the network is
+piecewise linear in its features, and its linear part starts at the least-squares fit,
+see :func:`fit`). An input change older than ``window`` samples cannot move the MLP's term.
 """
 
 from __future__ import annotations
@@ -38,6 +40,16 @@ def history_windows(u: jax.Array, window: int) -> jax.Array:
     return jnp.concatenate([diffs.reshape(N, -1), u], axis=1)
 
 
+def _steps(features: jax.Array, window: int) -> jax.Array:
+    """The window's per-sample steps ``u(t-l+1) - u(t-l)`` (l = 1 … W-1) and ``u(t)`` from
+    :func:`history_windows`' features: the same information, each step a feature of its own
+    (a velocity per lag), which a LeakyReLU layer can threshold one at a time."""
+    m_u = features.shape[-1] // window
+    diffs = features[..., : (window - 1) * m_u].reshape(*features.shape[:-1], window - 1, m_u)
+    steps = jnp.diff(diffs, axis=-2, prepend=jnp.zeros_like(diffs[..., :1, :]))
+    return jnp.concatenate([steps.reshape(*features.shape[:-1], -1), features[..., (window - 1) * m_u :]], axis=-1)
+
+
 class WindowedMLP(nnx.Module):
     """MLP over a window of input history; call it on a whole trajectory ``u (N, m_u)``.
 
@@ -56,11 +68,14 @@ class WindowedMLP(nnx.Module):
         self.window = check_int(window, "window")
         self.input_scale = input_scale
         self.output_scale = output_scale
-        sizes = [(window - 1) * n_inputs + n_inputs, *hidden, n_outputs]
-        self.feature_mean = nnx.Variable(jnp.zeros(sizes[0]))
-        self.feature_scale = nnx.Variable(jnp.full(sizes[0], input_scale))
+        n_features = (window - 1) * n_inputs + n_inputs
+        sizes = [n_features, *hidden, n_outputs]
+        self.feature_mean = nnx.Variable(jnp.zeros(n_features))
+        self.feature_scale = nnx.Variable(jnp.full(n_features, input_scale))
         self.layers = nnx.List([nnx.Linear(a, b, rngs=rngs, param_dtype=jnp.float64)
                                 for a, b in itertools.pairwise(sizes)])
+        self.shortcut = nnx.Linear(n_features, n_outputs, use_bias=False, kernel_init=nnx.initializers.zeros,
+                                   rngs=rngs, param_dtype=jnp.float64)
 
     def __call__(self, u: jax.Array) -> jax.Array:
         return self.head(history_windows(u, self.window))
@@ -68,10 +83,11 @@ class WindowedMLP(nnx.Module):
     def head(self, features: jax.Array) -> jax.Array:
         """The MLP on features from :func:`history_windows` (one sample or a batch)."""
         lead = (1,) * (features.ndim - 1)
-        x = (features - self.feature_mean[...].reshape(*lead, -1)) / self.feature_scale[...].reshape(*lead, -1)
+        x = (_steps(features, self.window) - self.feature_mean[...].reshape(*lead, -1)) / self.feature_scale[...].reshape(*lead, -1)
+        z = x
         for layer in self.layers[:-1]:
-            x = nnx.leaky_relu(layer(x))
-        return self.output_scale * self.layers[-1](x)
+            z = nnx.leaky_relu(layer(z))
+        return self.output_scale * (self.layers[-1](z) + self.shortcut(x))
 
 
 def _with_base(fn, base):
@@ -138,18 +154,30 @@ def fit(model: nnx.Module, train, validation, *, base=None, epochs: int = 200,
     """Train ``model`` (in place) so that ``as_plant(model, base)`` fits ``train = (u, y)``:
     Adam on the mean squared error, keeping the parameters of the best validation epoch
     (early stopping after ``patience`` epochs without improvement). With ``normalize`` a
-    :class:`WindowedMLP`'s features are first standardised over the training inputs.
+    :class:`WindowedMLP`'s features are first standardised over the training inputs and its
+    linear shortcut set to the least-squares fit of the training targets (ridge 1e-8 of the
+    features' scale), so Adam starts from the best linear window model and learns what it
+    leaves.
     ``learning_rate`` is a
     number or an optax schedule; ``progress`` shows a progress bar. Returns a
     :class:`FitReport`."""
     u_tr, y_tr = (as_array(a, f"train[{i}]", ndim=3) for i, a in enumerate(train))
     u_va, y_va = (as_array(a, f"validation[{i}]", ndim=3) for i, a in enumerate(validation))
     if normalize and isinstance(model, WindowedMLP):
-        feats = jax.vmap(lambda x: history_windows(x, model.window))(u_tr).reshape(-1, model.feature_mean.shape[0])
+        feats = jax.vmap(lambda x: _steps(history_windows(x, model.window), model.window))(u_tr)
+        feats = feats.reshape(-1, model.feature_mean.shape[0])
         model.feature_mean[...] = jnp.mean(feats, axis=0)
         model.feature_scale[...] = jnp.maximum(jnp.std(feats, axis=0), 1e-9)
     if base is not None:  # fixed: fit the MLP to what the base leaves over
         y_tr, y_va = y_tr - jax.vmap(base)(u_tr), y_va - jax.vmap(base)(u_va)
+    if normalize and isinstance(model, WindowedMLP):
+        x = np.asarray((feats - model.feature_mean[...]) / model.feature_scale[...])
+        target = np.asarray(y_tr).reshape(len(x), -1) / model.output_scale
+        mean = target.mean(axis=0)
+        gram = x.T @ x
+        gram[np.diag_indices_from(gram)] += 1e-8 * np.trace(gram) / len(gram)
+        model.shortcut.kernel[...] = jnp.asarray(np.linalg.solve(gram, x.T @ (target - mean)))
+        model.layers[-1].bias[...] = jnp.asarray(mean)
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
     def loss(p, u, y):

@@ -2,9 +2,14 @@
 
 - **LM**: a lifted linear model ``y = G u + c`` (causal impulse response over the whole
   trial, 314 lags), least squares on the training set.
-- **NL1**, **NL2**: ``y = LM(u) + MLP(window)``, a :class:`~jaxilc.models.WindowedMLP`
-  (LeakyReLU, 64-64) over 80 samples (200 ms) and 200 samples (500 ms) of input history, a
-  residual on top of LM, trained with Adam and early stopping on the validation set.
+- **NL1**, **NL2**: standalone networks ``y = u + MLP(window)``, a
+  :class:`~jaxilc.models.WindowedMLP` (LeakyReLU) over 80 samples (200 ms) and 200 samples
+  (500 ms) of input history: the MLP predicts the tracking error ``y − u`` from the input
+  alone (LM plays no part), trained with Adam and early stopping on the validation set.
+
+Training and validation data come from the families of :mod:`jaxilc.stage._data` not in
+:data:`~jaxilc.stage._data.HELD_OUT`; :func:`sigma_table` reports σ on fresh trajectories
+of every family, the held-out ones included.
 
 The weights live in ``jaxilc/stage/weights/*.npz`` (``python -m jaxilc.stage.train`` or
 ``jaxilc train`` regenerates them from the seeded data); nothing trains at import or run time.
@@ -47,12 +52,12 @@ class TrainingSettings(NamedTuple):
     """Everything that fixes the trained weights: data seed and sizes, optimiser settings."""
 
     seed: int = 0
-    sizes: tuple = (480, 80, 80)  #: train / validation / test trajectories
-    hidden: tuple = (64, 64)
-    epochs: int = 300
+    sizes: tuple = (120, 20, 20)  #: train / validation / test trajectories per family
+    hidden: tuple = (128, 128)
+    epochs: int = 150
     learning_rate: float = 3e-3  #: start of a cosine decay over the epochs
     batch_size: int = 8
-    patience: int = 60
+    patience: int = 30
 
 
 DEFAULT_TRAINING = TrainingSettings()  #: the settings the shipped weights were trained with
@@ -133,15 +138,23 @@ def read_mlp(path: Path) -> WindowedMLP:
 
 
 # -- the public pieces --------------------------------------------------------------------
+def _tracks(u):
+    """The part of NL1/NL2 that is not learned: the stage goes where it is told, ``y = u``."""
+    return u
+
+
+def _tracks_jacobian(u):
+    return jnp.eye(u.size, dtype=u.dtype)
+
+
 @functools.cache
 def _load(name: str, directory: Path):
-    lm = read_lm(directory / "lm.npz")
     if name == "lm":
-        return checked_plant(lm, "linear model LM")
+        return checked_plant(read_lm(directory / "lm.npz"), "linear model LM")
     mlp = read_mlp(directory / f"{name}.npz")
     if mlp.window != WINDOWS[name]:
         raise ValueError(f"model weights {directory / name}.npz have window {mlp.window}, not {WINDOWS[name]}: {_REGENERATE}")
-    return checked_plant(as_plant(mlp, base=lm), f"nonlinear model {name.upper()} ({mlp.window}-sample window)")
+    return checked_plant(as_plant(mlp, base=_tracks), f"nonlinear model {name.upper()} ({mlp.window}-sample window)")
 
 
 def load_model(name: str, directory: str | Path | None = None):
@@ -152,10 +165,10 @@ def load_model(name: str, directory: str | Path | None = None):
 
 @functools.cache
 def _jacobian(name: str, directory: Path):
-    lm = read_lm(directory / "lm.npz")
     if name == "lm":
-        return lm.jacobian
-    return windowed_jacobian(read_mlp(directory / f"{name}.npz"), base=lm, base_jacobian=lm.jacobian)
+        return read_lm(directory / "lm.npz").jacobian
+    _load(name, directory)  # the window check
+    return windowed_jacobian(read_mlp(directory / f"{name}.npz"), base=_tracks, base_jacobian=_tracks_jacobian)
 
 
 def load_jacobian(name: str, directory: str | Path | None = None):
@@ -167,41 +180,56 @@ def load_jacobian(name: str, directory: str | Path | None = None):
 
 
 def load_mlp(name: str, directory: str | Path | None = None) -> WindowedMLP:
-    """The NNX module behind NL1 or NL2 (its residual on top of LM)."""
+    """The NNX module behind NL1 or NL2 (its prediction of the tracking error ``y − u``)."""
     if name not in WINDOWS:
         raise ValueError(f"name must be one of {tuple(WINDOWS)}, got {name!r}")
     return read_mlp((Path(directory) if directory is not None else WEIGHTS_DIR) / f"{name}.npz")
 
 
-def held_out_set(settings: TrainingSettings = DEFAULT_TRAINING) -> _data.Dataset:
-    """The held-out trajectories (acceleration ≤ 3 m/s²) and the simulator's noiseless outputs."""
-    return _data.split("test", settings.seed, settings.sizes[2], noise_std=0.0)
+def held_out_set(family: str, settings: TrainingSettings = DEFAULT_TRAINING) -> _data.Dataset:
+    """Fresh trajectories of ``family`` (acceleration ≤ 3 m/s², a seed no training set uses)
+    and the simulator's noiseless outputs."""
+    return _data.split("test", settings.seed, settings.sizes[2], families=(family,), noise_std=0.0)
 
 
 def sigma_table(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING) -> dict:
-    """σ, the standard deviation of each model's prediction error against the simulator on
-    the held-out trajectories, in micrometres: ``{"lm": …, "nl1": …, "nl2": …}``."""
-    u, y = held_out_set(settings)
-    return {name: float(jnp.std(jax.jit(jax.vmap(load_model(name, directory)))(u) - y)) * 1e6 for name in MODELS}
+    """σ, the standard deviation of each model's prediction error against the simulator, in
+    micrometres, per family of references: ``{"lm": {"band_limited": …, …}, "nl1": …,
+    "nl2": …}``, each on fresh trajectories (a seed no training set uses); the families of
+    :data:`~jaxilc.stage._data.HELD_OUT` were never trained on. Each model also has
+    ``"trained"`` and ``"held_out"``: σ pooled over those families."""
+    sets = {f: held_out_set(f, settings) for f in _data.FAMILIES}
+    table = {}
+    for name in MODELS:
+        model = jax.jit(jax.vmap(load_model(name, directory)))
+        errors = {f: np.asarray(model(u) - y) for f, (u, y) in sets.items()}
+        row = {f: float(np.std(e)) * 1e6 for f, e in errors.items()}
+        for label, held in (("trained", False), ("held_out", True)):
+            pooled = [e for f, e in errors.items() if (f in _data.HELD_OUT) == held]
+            row[label] = float(np.std(np.concatenate(pooled))) * 1e6
+        table[name] = row
+    return table
 
 
 def train_models(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING,
                  progress: bool = True) -> dict:
-    """Fit LM and train NL1 and NL2 from the seeded data; write their weights to
-    ``directory`` (default: the package's). Returns per-model training information."""
+    """Fit LM and train NL1 and NL2 from the seeded data of the trained families; write
+    their weights to ``directory`` (default: the package's). Returns per-model training
+    information."""
     directory = Path(directory) if directory is not None else WEIGHTS_DIR
     data = _data.splits(settings.seed, settings.sizes)
     train_set, validation = data["train"], data["validation"]
     lm = fit_lifted_linear(train_set.u, train_set.y)
     save_lm(directory / "lm.npz", lm)
     info = {"lm": {"lags": int(lm.H.shape[0])}}
-    steps = settings.epochs * -(-settings.sizes[0] // settings.batch_size)
+    count = train_set.u.shape[0]
+    steps = settings.epochs * -(-count // settings.batch_size)
     for name, window in WINDOWS.items():
         if progress:
-            print(f"{name.upper()}: {window}-sample window, residual on LM")
-        model = WindowedMLP(window, hidden=settings.hidden, rngs=nnx.Rngs(settings.seed))
+            print(f"{name.upper()}: {window}-sample window, standalone (y = u + MLP)")
+        model = WindowedMLP(window, hidden=settings.hidden, output_scale=1e-3, rngs=nnx.Rngs(settings.seed))
         schedule = optax.cosine_decay_schedule(settings.learning_rate, steps)
-        report = fit(model, train_set, validation, base=lm, epochs=settings.epochs, learning_rate=schedule,
+        report = fit(model, train_set, validation, base=_tracks, epochs=settings.epochs, learning_rate=schedule,
                      batch_size=settings.batch_size, patience=settings.patience, seed=settings.seed,
                      progress=progress)
         info[name] = {"epochs_run": len(report.train), "best_epoch": report.best_epoch,

@@ -16,6 +16,7 @@ import numpy as np
 
 from jaxilc._checks import as_array, check_int, check_nonnegative
 from jaxilc._study import NOISE_STD
+from jaxilc.stage._target import TARGET_ROUNDING, TARGET_SCALE
 
 TRUTHS = ("nl2", "stage")
 COMPARE_C = (0.2, 0.5, 0.9)  #: the exponents of the normalised-error figure
@@ -27,14 +28,16 @@ SPEED_MARGIN = 2  #: faster counts when it gets within 5 % of the final value th
 class Settings(NamedTuple):
     """What a reproduction run does; :data:`FULL` and :data:`QUICK` are the presets."""
 
-    realizations: int = 6
+    realizations: int = 20
     iterations: int = 50
     c: float = 0.5  #: step-size exponent of the comparison studies
-    c_grid: tuple = (0.1, 0.2, 0.3, 0.5, 0.7, 0.9, 1.0)
+    c_grid: tuple = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.9, 1.0)
     eta0: float = 1.0
     noise_std: float = NOISE_STD
     truth: str = "nl2"
     seed: int = 0
+    scale: float = TARGET_SCALE  #: the letter's size, relative to 9 x 15 mm (:func:`jaxilc.stage.letter_r`)
+    rounding: float = TARGET_ROUNDING  #: the letter's corner rounding, samples
 
 
 FULL = Settings()
@@ -50,6 +53,9 @@ def check_settings(settings: Settings) -> Settings:
     for c in (settings.c, *settings.c_grid):
         power_decay(settings.eta0, c)  # the schedule's own rules: eta0 > 0, c >= 0
     check_nonnegative(as_array(settings.noise_std, "noise_std", ndim=0), "noise_std")
+    if not settings.scale > 0:
+        raise ValueError(f"scale must be positive, got {settings.scale}")
+    check_nonnegative(as_array(settings.rounding, "rounding", ndim=0), "rounding")
     _check_truth(settings.truth)
     return settings
 
@@ -158,12 +164,13 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
 
     settings = check_settings(settings)
     say = tqdm.tqdm.write if progress else (lambda *_: None)
-    problem = stage.problem()
+    letter = {"scale": settings.scale, "rounding": settings.rounding}
+    problem = stage.problem(**letter)
     truth = machine(settings.truth)
     models = {"LM": stage.load_model("lm"), "NL1": stage.load_model("nl1")}
     jacobians = {"LM": stage.load_jacobian("lm"), "NL1": stage.load_jacobian("nl1")}
     say("initial inputs: constant velocity, time-optimal (LM), refined (NL1) ...")
-    inits = {kind: stage.initial_input(kind) for kind in stage.INITIAL_INPUTS}
+    inits = {kind: stage.initial_input(kind, **letter) for kind in stage.INITIAL_INPUTS}
     K, R = settings.iterations, settings.realizations
 
     # every LM study sweeps the whole grid of exponents, so that all four share one

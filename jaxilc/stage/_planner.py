@@ -47,7 +47,7 @@ Cost: :math:`O(P^2)` memory for the caps, a few plans per round; well under a se
 the letter with the jitted simulator as model. For the stage's limits a lap of the letter
 'r' needs about 410-430 samples (the rest-to-rest moves between its nine sharp corners alone
 need more than 314 at :math:`a_{max}`), so :func:`jaxilc.stage.initial_input` rounds the
-corners first (:func:`jaxilc.stage._inputs.round_corners`) to fit the paper's 314.
+corners first (:func:`jaxilc.stage.round_corners`) to fit the paper's 314.
 """
 
 from __future__ import annotations

@@ -1,30 +1,37 @@
 r"""A physics-based simulator of a 2-axis precision motion stage (the case study's "machine").
 
 Two axes in a gantry: the x carriage carries the y axis, so x moves ``m_x + m_y``. Each
-axis has a cascade controller tracking the reference ``u`` (position P with velocity
-feedforward, velocity PI), a force limit, friction and cogging, and a lightly damped
-structural mode between drive and tool tip:
+axis is a ball-screw drive with a cascade controller tracking the reference ``u``
+(position P with velocity feedforward, velocity PI with back-calculation anti-windup), an
+amplifier current limit, a motor force constant that falls off towards the ends of the
+travel, friction and cogging, and a lightly damped structural mode between drive and tool
+tip:
 
 .. math::
 
     v_{ref} &= K_p (u - q) + \dot u, \qquad
-    F = \mathrm{sat}\big(K_v (v_{ref} - v) + K_i \textstyle\int (v_{ref} - v)\big),
-    \quad \mathrm{sat}(F) = F_{max}\tanh(F / F_{max}) \\
+    c = K_v (v_{ref} - v) + K_i\, \iota, \qquad
+    F = k(q)\, \frac{c}{(1 + (c / F_{max})^4)^{1/4}}, \quad k(q) = 1 - \gamma (q / q_{half})^2 \\
+    \dot\iota &= (v_{ref} - v) + \frac{F / k(q) - c}{K_i\, T_{aw}} \\
     m\,\ddot q &= F - b\,v - \big(F_c + (F_s - F_c)e^{-(v/v_{st})^2}\big)\tanh(v / v_\epsilon)
         - F_{cog}\sin(2\pi q / \lambda_{cog}) + \kappa\, m\, \ddot q_{other} \\
     \ddot\delta &= -\omega_s^2 \delta - 2\zeta_s\omega_s\dot\delta - \ddot q \\
     y_x &= q_x + \delta_x + \tfrac12 \beta_y q_y^2 + \alpha_x\, q_y\, \ddot q_x, \qquad
     y_y = q_y + \delta_y + \tfrac12 \beta_x q_x^2 + \alpha_y\, q_x\, \ddot q_y
 
-The last two terms of the output are the gantry's geometry: the bow :math:`\beta` of each
-guideway moves the tip across the other axis (straightness), and a drive force acting off
-the moving mass's centre yaws the beam in proportion to the other axis' position (an Abbe
-error, :math:`\alpha`). They make the stage clearly nonlinear at large moves while small
-moves near the centre stay almost linear.
-
 (:math:`\dot u` the backward difference of the reference), integrated with ``substeps``
 semi-implicit Euler steps inside each sample, the reference held constant over a sample.
 The output is the tool tip at the end of each sample; the stage starts at rest at ``u[0]``.
+
+The nonlinearity that a linear model cannot follow is mostly the friction of the ball
+screw and its guides (Coulomb 13.5 N on x, 9.5 N on y, a Stribeck peak above it, the sign
+smoothed over 5 mm/s, which stands in for the pre-sliding regime) against a conservatively
+tuned position loop (:math:`K_p` = 50 1/s): each reversal and each start from rest leaves
+a transient of some hundred micrometres that the integrator removes over tens of
+milliseconds. The geometric terms are small, as on a real stage: the guideways' bow
+:math:`\beta` (0.2 and 0.15 1/m: 10 and 7.5 µm at the ends of the travel) and an Abbe
+error :math:`\alpha` of the beam's yaw under acceleration (2e-4 s²: 6 µm at 10 mm and
+3 m/s²). docs/case_study.md tabulates every term with its size and origin.
 """
 
 from __future__ import annotations
@@ -38,34 +45,37 @@ import numpy as np
 from jaxilc._checks import as_array, check_int
 
 DT = 1 / 400  # sample time of the stage, s
+STROKE_HALF = 0.01  # m, half the travel of each axis
+ANTI_WINDUP = 0.01  # s, time constant of the velocity integrator's back-calculation
 
 
 class StageParams(NamedTuple):
     """Simulator parameters, SI units; per-axis fields are ``(x, y)`` pairs."""
 
     mass: tuple = (4.0, 2.5)  #: moving mass of each carriage alone, kg (x also carries y)
-    kp: tuple = (120.0, 140.0)  #: position-loop gain, 1/s
-    kv: tuple = (900.0, 600.0)  #: velocity-loop gain, N s/m
-    ki: tuple = (3.0e4, 2.0e4)  #: velocity-loop integral gain, N/m
-    force_max: tuple = (60.0, 40.0)  #: actuator force limit, N
+    kp: tuple = (50.0, 55.0)  #: position-loop gain, 1/s
+    kv: tuple = (350.0, 220.0)  #: velocity-loop gain, N s/m
+    ki: tuple = (4.0e3, 2.5e3)  #: velocity-loop integral gain, N/m
+    force_max: tuple = (30.0, 15.0)  #: amplifier's peak force (current limit), N
+    force_constant_drop: tuple = (0.1, 0.1)  #: motor force constant lost at the ends of the travel, fraction
     viscous: tuple = (8.0, 6.0)  #: viscous friction, N s/m
-    coulomb: tuple = (2.0, 1.5)  #: Coulomb friction, N
-    stiction: tuple = (3.0, 2.2)  #: static (Stribeck peak) friction, N
-    stribeck_velocity: tuple = (0.005, 0.005)  #: Stribeck velocity, m/s
-    smooth_velocity: tuple = (5e-4, 5e-4)  #: velocity scale of the smooth sign, m/s
+    coulomb: tuple = (13.5, 9.5)  #: Coulomb friction, N
+    stiction: tuple = (17.5, 12.5)  #: static (Stribeck peak) friction, N
+    stribeck_velocity: tuple = (0.01, 0.01)  #: Stribeck velocity, m/s
+    smooth_velocity: tuple = (5e-3, 5e-3)  #: velocity scale of the smooth sign, m/s
     cogging: tuple = (0.4, 0.3)  #: cogging force amplitude, N
     cogging_pitch: tuple = (0.016, 0.016)  #: cogging period in position, m
     mode_frequency: tuple = (2 * np.pi * 110.0, 2 * np.pi * 140.0)  #: structural mode, rad/s
     mode_damping: tuple = (0.03, 0.04)  #: structural mode damping ratio
     coupling: tuple = (0.01, 0.02)  #: cross-axis acceleration coupling (x<-y, y<-x)
-    bow: tuple = (25.0, 20.0)  #: guideway curvature, 1/m: the x guide bends the tip in y, the y guide in x
-    abbe: tuple = (0.03, 0.02)  #: yaw (Abbe) error per position of the other axis and acceleration, s^2
+    bow: tuple = (0.2, 0.15)  #: guideway curvature, 1/m: the x guide bends the tip in y, the y guide in x
+    abbe: tuple = (2e-4, 1.5e-4)  #: yaw (Abbe) error per position of the other axis and acceleration, s^2
     substeps: int = 10  #: integration steps per sample
 
 
 _POSITIVE = ("mass", "kp", "kv", "ki", "force_max", "stribeck_velocity", "smooth_velocity",
              "cogging_pitch", "mode_frequency", "mode_damping")
-_NONNEGATIVE = ("viscous", "coulomb", "stiction", "cogging")  # bow and abbe may take either sign
+_NONNEGATIVE = ("force_constant_drop", "viscous", "coulomb", "stiction", "cogging")  # bow and abbe may take either sign
 
 
 def _checked(params: StageParams | None) -> StageParams:
@@ -104,7 +114,11 @@ def _substep(params: StageParams, state, u, u_dot):
     moving = p.mass + jnp.array([p.mass[1], 0.0])
     v_ref = p.kp * (u - q) + u_dot
     err = v_ref - v
-    force = p.force_max * jnp.tanh((p.kv * err + p.ki * integ) / p.force_max)
+    command = p.kv * err + p.ki * integ
+    x = command / p.force_max
+    gain = 1.0 - p.force_constant_drop * (q / STROKE_HALF) ** 2
+    limited = p.force_max * x / (1.0 + x**4) ** 0.25  # the amplifier's current limit, rounded
+    force = gain * limited
     friction = (p.coulomb + (p.stiction - p.coulomb) * jnp.exp(-((v / p.stribeck_velocity) ** 2))) * jnp.tanh(
         v / p.smooth_velocity
     )
@@ -114,7 +128,8 @@ def _substep(params: StageParams, state, u, u_dot):
     v_next = v + h * acc
     d_acc = -(p.mode_frequency**2) * d - 2 * p.mode_damping * p.mode_frequency * d_dot - acc
     d_dot_next = d_dot + h * d_acc
-    return (q + h * v_next, v_next, integ + h * err, d + h * d_dot_next, d_dot_next, acc)
+    integ_dot = err + (limited - command) / (p.ki * ANTI_WINDUP)  # back-calculation while limited
+    return (q + h * v_next, v_next, integ + h * integ_dot, d + h * d_dot_next, d_dot_next, acc)
 
 
 def _tool_tip(params: StageParams, state):

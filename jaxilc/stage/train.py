@@ -28,11 +28,16 @@ def run(args: argparse.Namespace) -> None:
 
 
 def print_sigma_table(sigma: dict) -> None:
+    """σ per model and family (from :func:`jaxilc.stage.sigma_table`) beside the paper's."""
+    from jaxilc.stage._data import FAMILIES, HELD_OUT
+
     paper = {"lm": 236.4, "nl1": 16.50, "nl2": 11.27}
-    print("prediction error sigma on held-out trajectories (acceleration <= 3 m/s^2)")
-    print(f"  {'model':6s} {'jaxilc':>10s} {'paper':>10s}")
-    for name, value in sigma.items():
-        print(f"  {name.upper():6s} {value:8.2f} um {paper[name]:8.2f} um")
+    columns = [*FAMILIES, "trained", "held_out"]
+    print("prediction error sigma (um) against the simulator, fresh trajectories (acceleration <= 3 m/s^2);")
+    print(f"held out of training: {', '.join(HELD_OUT)}")
+    print(f"  {'model':6s}" + "".join(f"{c[:14]:>15s}" for c in columns) + f"{'paper':>9s}")
+    for name, row in sigma.items():
+        print(f"  {name.upper():6s}" + "".join(f"{row[c]:15.2f}" for c in columns) + f"{paper[name]:9.2f}")
 
 
 def main(argv: list[str] | None = None) -> None:
