@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from jaxilc.models import LiftedLinear, fit_lifted_linear
-from jaxilc.stage._data import max_acceleration, random_references, splits
+from jaxilc.stage._data import (
+    FAMILIES,
+    HELD_OUT,
+    family_references,
+    make_dataset,
+    max_acceleration,
+    splits,
+)
 
 
 def test_lifted_fit_recovers_a_known_causal_linear_system():
@@ -50,14 +57,26 @@ def test_lifted_fit_rejects_bad_data():
         fit_lifted_linear(np.zeros((3, 10, 2)), np.zeros((3, 10, 2)), lags=11)
 
 
-def test_random_references_are_seeded_band_limited_and_within_limits():
-    a = random_references(jax.random.key(1), 8)
-    b = random_references(jax.random.key(1), 8)
-    np.testing.assert_array_equal(a, b)
-    assert a.shape == (8, 314, 2)
-    assert np.all(max_acceleration(a) <= 3.0 + 1e-9)
-    assert np.all(np.abs(np.asarray(a)) < 0.01)
+@pytest.mark.parametrize("family", FAMILIES)
+def test_reference_families_are_seeded_at_rest_and_within_limits(family):
+    a = family_references(family, 1, 6)
+    np.testing.assert_array_equal(a, family_references(family, 1, 6))
+    assert not np.allclose(a, family_references(family, 2, 6))
+    assert a.shape == (6, 314, 2)
+    acc = max_acceleration(a)
+    assert np.all(acc <= 3.0 + 1e-9) and np.all(acc > 0.1)
+    assert np.all(np.abs(np.asarray(a)) <= 0.95 * 0.01 + 1e-12)  # inside 95 % of the workspace
     np.testing.assert_allclose(a[:, 1], a[:, 0], atol=1e-6)  # starts (nearly) at rest
+
+
+def test_training_data_leave_the_held_out_families_out():
+    assert set(HELD_OUT) < set(FAMILIES)
+    trained = [f for f in FAMILIES if f not in HELD_OUT]
+    data = make_dataset(4, 2, 40, noise_std=0.0)
+    expected = np.concatenate([np.asarray(family_references(f, 4, 2, 40)) for f in trained])
+    np.testing.assert_array_equal(data.u, expected)
+    with pytest.raises(ValueError, match="family must be one of"):
+        family_references("spiral", 0, 1)
 
 
 def test_splits_are_disjoint_and_reproducible():

@@ -52,29 +52,33 @@ def test_simulator_shapes_determinism_and_error_scale(plant):
 
 def test_simulator_removes_friction_in_steady_motion_but_not_at_reversals(plant):
     # a slow ramp out and back: in steady motion the integrators cancel friction (and
-    # viscous drag), so the tip settles onto the reference; each reversal leaves a
-    # transient of the order of the friction over the loop's stiffness, F_c / (K_p K_v)
-    t = np.arange(800) * stage.DT
-    ramp = np.minimum(t, 2.0 - t) * 5e-3  # 5 mm/s out for 1 s, then back
+    # viscous drag), so the tip settles onto the reference; the start from rest and the
+    # reversal leave transients of the order of the friction over the loop's stiffness,
+    # F_c / (K_p K_v), which die out within a second
+    t = np.arange(1600) * stage.DT
+    ramp = np.minimum(t, 4.0 - t) * 2.5e-3  # 2.5 mm/s out for 2 s, then back
     u = jnp.asarray(np.stack([ramp - 2.5e-3, 0.5 * ramp], 1))
     err = np.abs(np.asarray(plant(u) - u))
-    assert err[330:395].max() < 5e-6  # steady motion, the reversal at sample 400 still ahead
     p = stage.StageParams()
     stiffness = p.kp[0] * p.kv[0]
-    assert 0.1 * p.coulomb[0] / stiffness < err[400:480, 0].max() < 3 * p.stiction[0] / stiffness
+    assert 0.1 * p.coulomb[0] / stiffness < err[:200, 0].max() < 3 * p.stiction[0] / stiffness
+    assert err[600:780].max() < 10e-6  # steady motion, the reversal at sample 800 still ahead
+    assert 0.1 * p.coulomb[0] / stiffness < err[800:900, 0].max() < 3 * p.stiction[0] / stiffness
+    assert err[1400:1580].max() < 10e-6
 
 
 def test_simulator_at_rest_shows_exactly_the_guideway_bow(plant):
     # held still (where cogging pulls), the integrator brings the carriages to the
-    # reference; the tool tip is then off by the bow of the guideways alone
+    # reference, slowly against the friction (about 0.5 s per decade); the tool tip is then
+    # off by the bow of the guideways alone
     p = stage.StageParams()
-    rest = jnp.full((400, 2), 2e-3)
+    rest = jnp.full((2400, 2), 2e-3)
     bow = jnp.asarray(0.5 * np.array([p.bow[1], p.bow[0]]) * 2e-3**2)[None, :]
     y = plant(rest)
     assert float(jnp.abs(y - rest - bow).max()) < 10e-6
-    np.testing.assert_allclose(y[-50:] - rest[-50:], np.broadcast_to(bow, (50, 2)), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(y[-50:] - rest[-50:], np.broadcast_to(bow, (50, 2)), rtol=0, atol=1e-10)
     flat = jax.jit(stage.simulator(p._replace(bow=(0.0, 0.0))))
-    assert float(jnp.abs(flat(rest)[-50:] - rest[-50:]).max()) < 1e-8
+    assert float(jnp.abs(flat(rest)[-50:] - rest[-50:]).max()) < 1e-10
 
 
 def test_simulator_is_nonlinear_but_smooth(plant):

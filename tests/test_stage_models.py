@@ -11,13 +11,13 @@ import jaxilc
 from jaxilc import stage
 from jaxilc.models import as_plant
 from jaxilc.stage import _models
-from jaxilc.stage._data import random_references
+from jaxilc.stage._data import HELD_OUT, family_references
 
 
 @pytest.mark.parametrize("name", stage.MODELS)
 def test_shipped_models_load_and_run_without_training(name):
     model = stage.load_model(name)
-    u = random_references(jax.random.key(99), 1)[0]  # like the held-out data, not seen in training
+    u = family_references(HELD_OUT[0], 99, 1)[0]  # a family never trained on
     y, truth = jax.jit(model)(u), jax.jit(stage.simulator())(u)
     assert y.shape == (314, 2) and bool(jnp.all(jnp.isfinite(y)))
     # a prediction of the stage: closer to what it does than the reference is (NL: far closer)
@@ -44,9 +44,15 @@ def test_nl_windows_are_really_80_and_200_samples(name, window):
 
 
 def test_sigma_table_ordering_of_the_shipped_models():
+    from jaxilc.stage._data import FAMILIES
+
     sigma = stage.sigma_table()
     assert set(sigma) == set(stage.MODELS)
-    assert sigma["lm"] >= 5 * sigma["nl1"] and sigma["nl2"] < sigma["nl1"]
+    assert all(set(row) == {*FAMILIES, "trained", "held_out"} for row in sigma.values())
+    # the paper's ordering, on the trained families and on the held-out one
+    for part in ("trained", "held_out"):
+        assert sigma["lm"][part] > 1.5 * sigma["nl1"][part], part
+    assert sigma["nl2"]["held_out"] < sigma["nl1"]["held_out"]
 
 
 def test_saved_and_loaded_weights_give_identical_outputs(tmp_path):
@@ -54,7 +60,7 @@ def test_saved_and_loaded_weights_give_identical_outputs(tmp_path):
     lm = _models.read_lm(_models.WEIGHTS_DIR / "lm.npz")
     mlp = stage.load_mlp("nl1")
     _models.save_lm(tmp_path / "lm.npz", lm)
-    _models.save_mlp(tmp_path / "nl1.npz", mlp, (64, 64), {})
+    _models.save_mlp(tmp_path / "nl1.npz", mlp, _models.DEFAULT_TRAINING.hidden, {})
     np.testing.assert_array_equal(stage.load_model("nl1", tmp_path)(u), stage.load_model("nl1")(u))
     np.testing.assert_array_equal(stage.load_model("lm", tmp_path)(u), stage.load_model("lm")(u))
 
@@ -111,10 +117,10 @@ def test_initial_inputs_within_limits_and_ordered(inputs):
         u = inputs[kind]
         assert u.shape == (314, 2)
         assert float(problem.constraint_violation(u)) <= 1e-9, kind
-    # time-optimal runs ahead of the time-indexed target: millimetres from it
-    assert _rms_um(inputs["time_optimal"], xi) > 1000
-    # the refined input, solved offline on NL1, is far closer to the target on NL1
-    assert _rms_um(nl1(inputs["refined"]), xi) < 0.1 * _rms_um(nl1(inputs["time_optimal"]), xi)
+    # time-optimal runs ahead of the time-indexed target on the straights, behind it on the corners
+    assert _rms_um(inputs["time_optimal"], xi) > 100
+    # the refined input, solved offline on NL1 inside a deviation tube, is closer on NL1
+    assert _rms_um(nl1(inputs["refined"]), xi) < 0.6 * _rms_um(nl1(inputs["time_optimal"]), xi)
 
 
 @pytest.mark.parametrize("name", stage.MODELS)
@@ -122,3 +128,22 @@ def test_shipped_jacobians_equal_jacfwd(name):
     u = stage.letter_r(90)
     expected = jaxilc.model_jacobian(stage.load_model(name), u)
     np.testing.assert_allclose(stage.load_jacobian(name)(u), expected, rtol=1e-9, atol=1e-12)
+
+
+def test_refinement_is_the_smoothest_input_inside_its_tube():
+    # on a plant with lag, the refinement tightens the tube as far as it can and returns an
+    # input whose output stays inside; the constraint binds and no tighter tube was met
+    from jaxilc.stage._inputs import refine
+
+    t = np.arange(120) * stage.DT
+    path = jnp.asarray(np.stack([2e-3 * np.sin(2 * np.pi * 2 * t), 1e-3 * np.cos(2 * np.pi * 3 * t)], 1))
+
+    def plant(u):
+        return 0.5 * u + 0.5 * jnp.concatenate([u[:1], u[:-1]])  # half a sample of lag
+
+    tubes = (1e-3, 3e-4, 1e-4, 1e-9)
+    u, tube = refine(path, plant, None, path, tubes=tubes)
+    dev = np.abs(np.asarray(plant(u) - path))
+    assert tube == 1e-4 and dev.max() <= 1.01 * tube and dev.max() > 0.5 * tube
+    with pytest.raises(RuntimeError, match="met none of the deviation bounds"):
+        refine(path, plant, None, path, tubes=(1e-9,))

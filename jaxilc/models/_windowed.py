@@ -171,7 +171,7 @@ def fit(model: nnx.Module, train, validation, *, base=None, epochs: int = 200,
     if base is not None:  # fixed: fit the MLP to what the base leaves over
         y_tr, y_va = y_tr - jax.vmap(base)(u_tr), y_va - jax.vmap(base)(u_va)
     if normalize and isinstance(model, WindowedMLP):
-        x = np.asarray((feats - model.feature_mean[...]) / model.feature_scale[...])
+        x = (np.asarray(feats) - np.asarray(model.feature_mean[...])) / np.asarray(model.feature_scale[...])
         target = np.asarray(y_tr).reshape(len(x), -1) / model.output_scale
         mean = target.mean(axis=0)
         gram = x.T @ x

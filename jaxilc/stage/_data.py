@@ -158,12 +158,6 @@ def family_references(family: str, seed: int, count: int, n: int = 314, *, a_max
     return jnp.asarray(out)
 
 
-def random_references(key, count: int, n: int = 314, *, a_max: float = A_MAX):
-    """``count`` ``band_limited`` references from a JAX ``key`` (a seed drawn from it)."""
-    seed = int(jax.random.randint(key, (), 0, 2**31 - 1))
-    return family_references("band_limited", seed, count, n, a_max=a_max)
-
-
 def make_dataset(seed: int, count: int, n: int = 314, *, families=None, noise_std: float = 1e-6,
                  params=None) -> Dataset:
     """``count`` references per family in ``families`` (default: those not :data:`HELD_OUT`),

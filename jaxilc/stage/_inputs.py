@@ -62,10 +62,10 @@ def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_I
     import jaxilc
 
     best = None
-    for tube in sorted(tubes, reverse=True):
+    for tube in sorted(tubes, reverse=True):  # jacobian None: jax.jacfwd of the model
         prob = jaxilc.TrackingProblem(path, DT, Qa=1e-2, Ra=1.0, v_max=v_max, a_max=a_max,
                                       workspace=(path - tube, path + tube))
-        policy = jaxilc.SQPILC(prob, model, step_size=1.0, jacobian=jacobian)
+        policy = jaxilc.SQPILC(prob, model, step_size=1.0, **({} if jacobian is None else {"jacobian": jacobian}))
         result = jaxilc.run(policy, model, u0 if best is None else best[0], iterations)
         u = jnp.asarray(result.u[-1])
         solved = bool(jnp.all(result.status == jaxilc.Status.SOLVED))
