@@ -12,7 +12,7 @@ share of the squared error within ±6 samples of the letter's sharp corners (hea
 above 30° on the unrounded letter). Variants, on the 9 x 15 mm letter and on the study's
 target (``stage.target``): the paper's problem (v, a, j limits, Ra = 1e-2, the workspace),
 Ra = 0 (limits only), no limits (Ra only), each limit alone; then the full problem on the
-letter at 1, 3/4 and 1/2 of its size with its corners rounded by 0, 4, 8 and 12 samples
+letter at 1, 3/4, 1/2, 0.3, 0.25 and 0.2 of its size with its corners rounded by 0, 4, 8 and 12 samples
 (``stage.letter_r(scale=, rounding=)``), with the target's own largest acceleration and
 jerk against the limits (above 1: the limit binds at the corners). Where the default active-set backend refuses a QP (Ra = 0 leaves the condensed
 Hessian singular: LM's Jacobian is rank-deficient), the variant is solved with ProxSuite
@@ -100,7 +100,7 @@ def main():
     print("\nthe full problem on letters of other sizes and corner roundings (samples of the Gaussian)")
     print(f"{'letter':46s} {'floor':>10s} {'last step':>10s} {'tracking':>9s} {'Ra term':>9s} {'corners':>8s}"
           f" {'max a/a_max':>12s} {'max j/j_max':>12s}")
-    for scale in (1.0, 0.75, 0.5):
+    for scale in (1.0, 0.75, 0.5, 0.3, 0.25, 0.2):
         for rounding in (0.0, 4.0, 8.0, 12.0):
             xi = stage.letter_r(scale=scale, rounding=rounding)
             prob = stage.problem()

@@ -15,7 +15,6 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxilc._checks import as_array, check_int, check_nonnegative
-from jaxilc._study import NOISE_STD
 from jaxilc.stage._target import TARGET_ROUNDING, TARGET_SCALE
 
 TRUTHS = ("nl2", "stage")
@@ -32,8 +31,8 @@ class Settings(NamedTuple):
     iterations: int = 50
     c: float = 0.5  #: step-size exponent of the comparison studies
     c_grid: tuple = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.9, 1.0)
-    eta0: float = 1.0
-    noise_std: float = NOISE_STD
+    eta0: float = 0.3  #: first step size, inferred (docs/reproduction.md, the regime sweep)
+    noise_std: float = 5e-6  #: measurement noise per sample and axis, m (the regime sweep)
     truth: str = "nl2"
     seed: int = 0
     scale: float = TARGET_SCALE  #: the letter's size, relative to 9 x 15 mm (:func:`jaxilc.stage.letter_r`)
