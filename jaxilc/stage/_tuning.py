@@ -4,7 +4,7 @@ experiments. Plain data in, plain data out; :mod:`jaxilc.tune_letter` writes the
 
 NL2 plays the machine, LM supplies the derivatives, the start is the time-optimal input.
 Tuning costs ``steps × realizations × (iterations + 1)`` experiments; the grid then has
-``steps`` exponents ``c`` (with the paper's ``η0 = 1``) on the same training realizations,
+``steps`` exponents ``c`` (with the study's ``η0``, :data:`jaxilc.stage.FULL`) on the same training realizations,
 and its best ``c`` is the one with the lowest mean measure (final rms, or its mean over the
 iterations) there. All three are judged
 on ``held_out`` noise realizations that no choice saw.
@@ -20,6 +20,7 @@ import numpy as np
 from jaxilc._checks import as_array, check_int, check_nonnegative, check_positive
 from jaxilc._study import NOISE_STD
 from jaxilc._tune import MEASURES
+from jaxilc.stage._paper import FULL
 
 TUNED = ("schedule", "per_iteration", "weights")
 PAPER_C = 0.5
@@ -79,7 +80,7 @@ def tune_letter(settings: TuneSettings = DEFAULT, progress: bool = True) -> dict
     K, R = settings.iterations, settings.realizations
     problem, truth = stage.problem(), stage.machine("nl2")
     u0 = stage.initial_input("time_optimal")
-    paper = jaxilc.SQPILC(problem, stage.load_model("lm"), step_size=jaxilc.power_decay(1.0, PAPER_C),
+    paper = jaxilc.SQPILC(problem, stage.load_model("lm"), step_size=jaxilc.power_decay(FULL.eta0, PAPER_C),
                           jacobian=stage.load_jacobian("lm"), constant_jacobian=True)
     if settings.tuned == "schedule":
         start = paper
@@ -99,7 +100,7 @@ def tune_letter(settings: TuneSettings = DEFAULT, progress: bool = True) -> dict
                       seed=settings.seed, held_out_seed=settings.held_out_seed, progress=progress, **common)
     tune_seconds = time.perf_counter() - t0
 
-    # the same experiments spent on a grid of c (η0 = 1), judged on the training noise
+    # the same experiments spent on a grid of c (the study's η0), judged on the training noise
     cs = np.linspace(0.0, settings.c_max, settings.steps)
     t0 = time.perf_counter()
     grid = jaxilc.study(paper, truth, u0, realizations=R, seed=settings.seed,
@@ -116,8 +117,8 @@ def tune_letter(settings: TuneSettings = DEFAULT, progress: bool = True) -> dict
         forward_seconds = time.perf_counter() - t0
 
     contenders = {
-        f"paper (eta0 = 1, c = {PAPER_C})": paper,
-        f"grid best (eta0 = 1, c = {best_c:.3f})": eqx.tree_at(lambda p: p.step_size.c, paper,
+        f"paper c (eta0 = {FULL.eta0:g}, c = {PAPER_C})": paper,
+        f"grid best (eta0 = {FULL.eta0:g}, c = {best_c:.3f})": eqx.tree_at(lambda p: p.step_size.c, paper,
                                                                  jaxilc.power_decay(1.0, best_c).c),
         f"tuned ({settings.tuned})": res.policy,
     }
