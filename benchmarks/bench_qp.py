@@ -4,8 +4,8 @@ Run: ``pip install -e ".[bench]" && python benchmarks/bench_qp.py [--repeats R] 
 
 Prints, all measured in this run (each timing: warm-up first, compiled, median of repeats):
 
-1. The letter workload (``jaxilc.stage.problem()``, N = 314, NL2 as the machine, 1 µm
-   noise): LM (constant Jacobian, kept) and NL1 (new Jacobian each QP) derivatives, from
+1. The letter workload (``jaxilc.stage.problem()``, N = 314, NL2 as the machine, the
+   study's step size and noise, ``stage.FULL``: η0 = 0.3, c = 0.5, 5 µm): LM (constant Jacobian, kept) and NL1 (new Jacobian each QP) derivatives, from
    the constant-velocity and the time-optimal starts, the QPs of the first 10 iterations.
    For each: ``policy.step`` split into Jacobian, QP build (with the factorisation for a
    changing Jacobian), solve and the rest; the same condensed QPs solved by CasADi + OSQP
@@ -38,6 +38,7 @@ from jaxilc._solver import QPSolver, _proxsuite, setup, solve_qp, solve_qp_from
 from jaxilc.demo import servo_plant
 
 EPS_OSQP = 1e-9
+ETA0, NOISE = stage.FULL.eta0, stage.FULL.noise_std  # the study's regime
 BIG = 1e20
 FAST = QPSolver("active_set")  # what "jaxilc" means in the tables (the condensed-form default)
 
@@ -52,7 +53,7 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def along_a_run(policy, plant, u0, count, noise=1e-6, seed=0):
+def along_a_run(policy, plant, u0, count, noise=NOISE, seed=0):
     """(state, y) at each of the first ``count`` iterations of a run (policy.step)."""
     key = jax.random.key(seed)
     measure = jax.jit(lambda u, k: plant(u) + noise * jax.random.normal(k, u.shape))
@@ -299,7 +300,7 @@ def main():
     for start in ("constant_velocity", "time_optimal"):
         u0 = stage.initial_input(start)
         for name, (model, kw) in models.items():
-            policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(1.0, 0.5), solver=FAST, **kw)
+            policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(ETA0, 0.5), solver=FAST, **kw)
             summary[name, start] = workload(f"{name}, {start} start", policy, nl2, u0, K, R,
                                             new_matrices=name != "LM")
 
@@ -327,19 +328,19 @@ def main():
 
     print("\n3. batches and studies on the letter, LM derivatives, NL2 as the machine")
     u0 = stage.initial_input("constant_velocity")
-    policy = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(1.0, 0.5), solver=FAST, **models["LM"][1])
-    one = jax.jit(lambda k: jaxilc.run(policy, nl2, u0, 10, key=k, noise_std=1e-6).rms)
+    policy = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(ETA0, 0.5), solver=FAST, **models["LM"][1])
+    one = jax.jit(lambda k: jaxilc.run(policy, nl2, u0, 10, key=k, noise_std=NOISE).rms)
     keys = jax.random.split(jax.random.key(0), 16)
     t0 = time.perf_counter()
     jax.block_until_ready(one.lower(keys[0]).compile())
     print(f"  compile time of run (K = 10, jit): {time.perf_counter() - t0:.2f} s")
-    batch = jax.jit(jax.vmap(lambda k: jaxilc.run(policy, nl2, u0, 10, key=k, noise_std=1e-6).rms))
+    batch = jax.jit(jax.vmap(lambda k: jaxilc.run(policy, nl2, u0, 10, key=k, noise_std=NOISE).rms))
     t_seq = median_time(lambda: [one(k) for k in keys], 3)
     t_batch = median_time(lambda: batch(keys), 3)
     print(f"  16 sequential runs of 10 iterations: {t_seq:.2f} s; one vmapped batch of 16: {t_batch:.2f} s;"
           f" speed-up x{t_seq / t_batch:.2f}")
-    ref = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(1.0, 0.5), solver="proxsuite", **models["LM"][1])
-    curves = [np.asarray(jaxilc.run(p, nl2, u0, 20, key=keys[0], noise_std=1e-6).rms) for p in (policy, ref)]
+    ref = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(ETA0, 0.5), solver="proxsuite", **models["LM"][1])
+    curves = [np.asarray(jaxilc.run(p, nl2, u0, 20, key=keys[0], noise_std=NOISE).rms) for p in (policy, ref)]
     print(f"  rms curve of a 20-iteration run vs the ProxSuite path: max relative difference "
           f"{np.max(np.abs(curves[0] - curves[1]) / curves[1]):.1e}")
     realizations, cs, iters = (8, [0.5], 10) if args.quick else (64, [0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.9], 50)

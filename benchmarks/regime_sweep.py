@@ -1,7 +1,7 @@
 """The paper's regime, inferred: the study under every η0 × noise level (and on other
 letters), the regime's signs and every finding's verdict per run.
 
-Run: ``python benchmarks/regime_sweep.py [--realizations R] [--iterations K] [--letters]``
+Run: ``python benchmarks/regime_sweep.py [--realizations R] [--iterations K] [--sweep-eta0 E ...] [--letters]``
 
 The paper gives neither the first step size η0 nor the noise level. Its figures imply a
 regime: convergence over tens of iterations (it shows 10 and 50), differences between the
@@ -83,6 +83,8 @@ def main():
     parser.add_argument("--letters", action="store_true", help="also run the chosen regime on the other letters")
     parser.add_argument("--only-letters", action="store_true", help="only the letters")
     parser.add_argument("--eta0", type=float, default=stage.FULL.eta0, help="the chosen regime's eta0")
+    parser.add_argument("--sweep-eta0", type=float, nargs="+", default=[0.1, 0.3, 1.0],
+                        help="the eta0 values of the sweep (default 0.1 0.3 1)")
     parser.add_argument("--noise", type=float, default=stage.FULL.noise_std * 1e6, help="the chosen noise, um")
     args = parser.parse_args()
     K = args.iterations
@@ -95,7 +97,7 @@ def main():
     print(header)
     start = time.perf_counter()
     if not args.only_letters:
-        for eta0 in (0.1, 0.3, 1.0):
+        for eta0 in args.sweep_eta0:
             for noise in (1.0, 5.0, 10.0):
                 r = judge(base._replace(eta0=eta0, noise_std=noise * 1e-6))
                 print(row(f"eta0 {eta0:g}, noise {noise:g} um", r, K), flush=True)

@@ -145,5 +145,26 @@ def test_refinement_is_the_smoothest_input_inside_its_tube():
     u, tube = refine(path, plant, None, path, tubes=tubes)
     dev = np.abs(np.asarray(plant(u) - path))
     assert tube == 1e-4 and dev.max() <= 1.01 * tube and dev.max() > 0.5 * tube
+    # a bound below what the start meets: the walk in from the start's own deviation
+    # (31 um) goes as far as it can, short of 1 nm, and says where it stopped
+    u, tube = refine(path, plant, None, path, tubes=(1e-9,))
+    dev = np.abs(np.asarray(plant(u) - path))
+    assert 1e-9 < tube < 3e-5 and dev.max() <= 1.01 * tube
     with pytest.raises(RuntimeError, match="met none of the deviation bounds"):
-        refine(path, plant, None, path, tubes=(1e-9,))
+        refine(path, plant, None, path, tubes=(1e-3,), v_max=1e-3)  # no input within the v limit
+
+
+def test_refinement_walks_in_from_a_start_beyond_its_widest_bound():
+    # the 9 x 15 mm letter with sharp corners: the time-optimal start lies 7.4 mm from it on
+    # NL1, beyond the widest bound (1 mm), which the first steps cannot meet; the walk in
+    # (halving from the start's own deviation) gets as close as it can and says how close
+    from jaxilc.stage._inputs import refine
+
+    letter = {"scale": 1.0, "rounding": 0.0}
+    u0, path = stage.initial_input("time_optimal", **letter), stage.problem(**letter).target
+    nl1 = stage.load_model("nl1")
+    start = float(jnp.abs(nl1(u0) - path).max())
+    assert start > 2e-3
+    u, tube = refine(u0, nl1, stage.load_jacobian("nl1"), path, tubes=(1e-3,))
+    dev = float(jnp.abs(nl1(u) - path).max())
+    assert 1e-3 < tube < start and dev <= 1.01 * tube

@@ -33,7 +33,8 @@ def initial_input(kind: str, n: int = 314, *, scale: float = TARGET_SCALE, round
     - ``"refined"``: the time-optimal input refined offline on NL1 by an optimisation of its
       own, as in the paper, not the study's cost (:func:`refine`): the smoothest input whose
       NL1 output stays within a deviation bound of Ξ, under the v and a limits, the bound
-      tightened step by step from 1 mm while NL1 can meet it.
+      tightened step by step from 1 mm (or from the start's own deviation where larger)
+      while NL1 can meet it.
 
     Computed on demand (seconds) and cached.
     """
@@ -57,22 +58,33 @@ def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_I
     study's weight relative to the acceleration term), by continuation on ``d``: from
     ``u0``, ``iterations`` full SQP steps on ``model`` (exact derivatives, no noise) inside
     each bound of ``tubes`` in turn (widest first), each from the last accepted input, while
-    the QPs stay feasible and the result meets the bound (within 1 %). Returns ``(u, d)``
-    for the tightest bound met."""
+    the QPs stay feasible and the result meets the bound (within 1 %). Where ``u0`` itself
+    deviates by more than the widest bound (a large or sharp letter), the continuation
+    first walks in, halving the bound from that deviation down to the widest one (steps
+    that need not meet their bound). Returns ``(u, d)`` for the tightest bound met."""
     import jaxilc
 
-    best = None
-    for tube in sorted(tubes, reverse=True):  # jacobian None: jax.jacfwd of the model
+    bounds = sorted(tubes, reverse=True)
+    walk, d = [], float(jnp.abs(model(u0) - path).max())
+    while d > bounds[0]:
+        walk.append(d)
+        d /= 2
+    current, best = u0, None
+    for tube in walk + bounds:  # jacobian None: jax.jacfwd of the model
         prob = jaxilc.TrackingProblem(path, DT, Qa=1e-2, Ra=1.0, v_max=v_max, a_max=a_max,
                                       workspace=(path - tube, path + tube))
         policy = jaxilc.SQPILC(prob, model, step_size=1.0, **({} if jacobian is None else {"jacobian": jacobian}))
-        result = jaxilc.run(policy, model, u0 if best is None else best[0], iterations)
+        result = jaxilc.run(policy, model, current, iterations)
         u = jnp.asarray(result.u[-1])
         solved = bool(jnp.all(result.status == jaxilc.Status.SOLVED))
-        if not (solved and float(jnp.abs(model(u) - path).max()) <= 1.01 * tube
-                and float(prob.constraint_violation(u)) <= 1e-9):
+        if not (solved and float(prob.constraint_violation(u)) <= 1e-9):
             break
-        best = (u, tube)
+        meets = float(jnp.abs(model(u) - path).max()) <= 1.01 * tube
+        if not meets and tube in bounds:
+            break
+        current = u  # a bound of the walk need not be met: it only leads the input inwards
+        if meets:
+            best = (u, tube)
     if best is None:
         raise RuntimeError(f"the refinement met none of the deviation bounds {tubes} m")
     return best
