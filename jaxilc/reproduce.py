@@ -141,8 +141,12 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     judged = findings(curves_xi, finals, spreads, grid_medians)
 
     say("prediction-error table ...")
+    ok = (jaxilc.Status.SOLVED, jaxilc.Status.CONVERGED)
+    rejected = {"/".join(job): int(np.sum(~np.isin(np.asarray(r.result.status), ok))) for job, r in runs.items()}
     results = {
         "sigma_um": stage.sigma_table(),
+        "rejected_steps": {"per_study": rejected, "of_steps_each": {"/".join(job): int(np.asarray(r.result.status).size)
+                                                                   for job, r in runs.items()}},
         "initial_rms_um": {kind: float(problem.rms(truth_jit(u))) * 1e6 for kind, u in inits.items()},
         "studies": studies,
         "findings": judged,
@@ -165,6 +169,11 @@ def print_summary(results: dict) -> None:
         print(f"{name:12s} {band['median'][0]:8.2f} um {band['median'][-1]:10.2f} um "
               f"{band['lo'][-1]:8.2f}-{band['hi'][-1]:.2f} um")
     print()
+    rejected = {job: n for job, n in results["rejected_steps"]["per_study"].items() if n}
+    if rejected:
+        total = results["rejected_steps"]["of_steps_each"]
+        print("WARNING: steps rejected (a failed QP or measurement; the input stayed where it was, see "
+              "jaxilc.Status): " + ", ".join(f"{job} {n} of {total[job]}" for job, n in rejected.items()))
     for f in results["findings"]:
         print(f"[{'reproduced' if f['reproduced'] else 'NOT reproduced':>14s}] {f['finding']}\n{'':17s}{f['evidence']}")
     print(f"\n{results['settings']['seconds']:.0f} s in all")

@@ -23,7 +23,9 @@ def test_quick_run_writes_every_figure_and_the_documented_results(quick_run):
         assert data.startswith(PNG) and len(data) > 5000, name
     assert not list(quick_run.glob("*.tmp"))
     results = json.loads((quick_run / "results.json").read_text())
-    assert set(results) >= {"sigma_um", "studies", "findings", "settings"}
+    assert set(results) >= {"sigma_um", "studies", "findings", "settings", "rejected_steps"}
+    assert set(results["rejected_steps"]["per_study"]) == set(results["settings"]["seconds_per_study"])
+    assert not any(results["rejected_steps"]["per_study"].values())  # the study's regime: every QP solves
     assert set(results["sigma_um"]) == {"lm", "nl1", "nl2"}
     assert set(results["studies"]) == {name[:-4] for name in reproduce.FIGURES}
     for finding in results["findings"]:

@@ -1,0 +1,52 @@
+"""Single runs of the study's letter at η0 = 0.3 and η0 = 1, with the active-set solver's
+default slots and with all of them: rms, rejected steps and time per iteration.
+
+Run: ``python benchmarks/eta0_single_runs.py``
+
+NL2 as the machine, c = 0.5, 5 µm noise, one realization, 50 iterations, from the
+constant-velocity and the time-optimal starts, LM and NL1 derivatives. Each run is jitted,
+warmed up once (another noise seed) and then timed. With η0 = 1, LM's QPs after the first
+full step have more active rows than the default slots (``max(128, n/4)``): the steps are
+rejected (``Status.SOLVER_ERROR``) unless ``QPSolver("active_set", max_active=n)``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+import jaxilc
+from jaxilc import stage
+from jaxilc.stage._paper import machine
+
+
+def main():
+    s = stage.FULL
+    letter = {"scale": s.scale, "rounding": s.rounding}
+    problem, truth = stage.problem(**letter), machine(s.truth)
+    n = problem.target.size
+    print(f"{'start':17s} {'model':5s} {'eta0':>4s} {'slots':>7s}  rms after 0 / 10 / 20 / 50 (um)   rejected  ms/iter")
+    for start in ("constant_velocity", "time_optimal"):
+        u0 = stage.initial_input(start, **letter)
+        for name in ("lm", "nl1"):
+            for eta0, slots in ((0.3, None), (1.0, None), (1.0, n)):
+                policy = jaxilc.SQPILC(problem, stage.load_model(name), step_size=jaxilc.power_decay(eta0, 0.5),
+                                       jacobian=stage.load_jacobian(name), constant_jacobian=name == "lm",
+                                       solver=jaxilc.QPSolver("active_set", max_active=slots))
+                run = jax.jit(lambda key, policy=policy, u0=u0: jaxilc.run(policy, truth, u0, 50, key=key,
+                                                                           noise_std=s.noise_std))
+                jax.block_until_ready(run(jax.random.key(0)).rms)
+                t0 = time.perf_counter()
+                result = run(jax.random.key(1))
+                jax.block_until_ready(result.rms)
+                seconds = time.perf_counter() - t0
+                rms = np.asarray(result.rms) * 1e6
+                rejected = int(np.sum(~np.isin(np.asarray(result.status), (jaxilc.Status.SOLVED, jaxilc.Status.CONVERGED))))
+                print(f"{start:17s} {name:5s} {eta0:4g} {slots or 'default':>7}  {rms[0]:7.1f} {rms[10]:7.1f} "
+                      f"{rms[20]:7.1f} {rms[50]:8.2f}   {rejected:3d} of 50  {seconds / 50 * 1e3:7.0f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""What limits NL1/NL2's σ: the simulator's terms, the data's size, the network's width.
+
+Run: ``python benchmarks/model_limits.py [--set NAME=X,Y ...] [--train-count C]
+[--epochs E] [--window W] [--hidden H ...] [--learning-rate LR]``
+
+Generates the identification data (:func:`jaxilc.stage.make_dataset`'s families, the
+trained ones) from the simulator with the given :class:`jaxilc.stage.StageParams` fields
+changed (``--set coulomb=0,0 stiction=0,0``: no friction), fits LM on it and prints LM's σ
+per family on fresh trajectories; with ``--epochs`` > 0 it then trains a
+:class:`jaxilc.models.WindowedMLP` of ``--window`` samples (80: NL1, 200: NL2) the way the
+shipped ones start (standardised features, least-squares shortcut, ``y = u + MLP``) but
+with Adam on minibatches of 512 *samples* drawn from the precomputed windows of all
+trajectories (one epoch: every sample once), and prints its σ per family, its last
+training loss and best validation rms. Also prints the linearised closed loop's slowest
+time constant at rest and in motion (friction off): the memory a window must cover.
+Nothing here changes the shipped models.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from jaxilc import stage
+from jaxilc.models import WindowedMLP, as_plant, fit, fit_lifted_linear
+from jaxilc.models._windowed import history_windows
+from jaxilc.stage import _data, _models
+from jaxilc.stage._simulator import DT, _checked, _substep
+
+
+def slowest_time_constant(params) -> float:
+    """Slowest time constant (s) of the closed loop linearised at rest (zero input)."""
+    p, zero = _checked(params), jnp.zeros(2)
+
+    def flat_step(x):
+        return jnp.stack(_substep(p, tuple(x.reshape(6, 2)), zero, zero)).ravel()
+
+    ev = np.linalg.eigvals(np.asarray(jax.jacfwd(flat_step)(jnp.zeros(12))))
+    s = np.log(ev[np.abs(ev) > 1e-12].astype(complex)) / (DT / p.substeps)
+    return -1.0 / s.real.max()
+
+
+def train_on_samples(window, hidden, train, validation, epochs, batch=512, learning_rate=3e-3):
+    """A WindowedMLP (y = u + MLP) started like the shipped ones, then Adam on minibatches
+    of samples; returns (model, last training rms, best validation rms), metres."""
+    model = WindowedMLP(window, hidden=hidden, output_scale=1e-3, rngs=nnx.Rngs(0))
+    fit(model, train, validation, base=_models._tracks, epochs=1, learning_rate=0.0, batch_size=len(train.u))
+    features = jax.vmap(lambda u: history_windows(u, window))
+    x_tr, x_va = (features(d.u).reshape(-1, 2 * window) for d in (train, validation))
+    y_tr, y_va = ((d.y - d.u).reshape(-1, 2) for d in (train, validation))
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+
+    def loss(p, x, y):
+        return jnp.mean((nnx.merge(graphdef, p, rest).head(x) - y) ** 2)
+
+    per_epoch = len(x_tr) // batch
+    tx = optax.adam(optax.cosine_decay_schedule(learning_rate, epochs * per_epoch))
+
+    @jax.jit
+    def epoch(p, opt, key):
+        order = jax.random.permutation(key, len(x_tr))[: per_epoch * batch].reshape(per_epoch, batch)
+
+        def step(carry, idx):
+            p, opt = carry
+            value, grads = jax.value_and_grad(loss)(p, x_tr[idx], y_tr[idx])
+            updates, opt = tx.update(grads, opt, p)
+            return (optax.apply_updates(p, updates), opt), value
+
+        (p, opt), values = jax.lax.scan(step, (p, opt), order)
+        return p, opt, values.mean()
+
+    validate = jax.jit(loss)
+    opt, key, best, best_params, last = tx.init(params), jax.random.key(0), np.inf, params, np.nan
+    for _ in range(epochs):
+        key, sub = jax.random.split(key)
+        params, opt, last = epoch(params, opt, sub)
+        v = float(validate(params, x_va, y_va))
+        if v < best:
+            best, best_params = v, params
+    nnx.update(model, best_params)
+    return model, float(np.sqrt(last)), float(np.sqrt(best))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--set", nargs="*", default=[], metavar="NAME=X,Y", help="StageParams fields to change")
+    parser.add_argument("--train-count", type=int, default=_models.DEFAULT_TRAINING.sizes[0],
+                        help="training trajectories per family (shipped: 120)")
+    parser.add_argument("--epochs", type=int, default=0, help="epochs of the sample-minibatch training (0: LM only)")
+    parser.add_argument("--window", type=int, default=80)
+    parser.add_argument("--hidden", type=int, nargs="+", default=list(_models.DEFAULT_TRAINING.hidden))
+    parser.add_argument("--learning-rate", type=float, default=3e-3, help="start of the cosine decay")
+    args = parser.parse_args()
+    changes = {}
+    for item in args.set:
+        name, _, values = item.partition("=")
+        changes[name] = tuple(float(v) for v in values.split(","))
+    params = stage.StageParams()._replace(**changes)
+    moving = params._replace(coulomb=(0.0, 0.0), stiction=(0.0, 0.0))
+    print(f"changes {changes or 'none'}; slowest time constant at rest {slowest_time_constant(params) * 1e3:.0f} ms, "
+          f"in motion (friction off) {slowest_time_constant(moving) * 1e3:.0f} ms")
+    t0 = time.perf_counter()
+    train = _data.split("train", 0, args.train_count, params=params)
+    validation = _data.split("validation", 0, 20, params=params)
+    tests = {f: _data.split("test", 0, 20, families=(f,), noise_std=0.0, params=params) for f in _data.FAMILIES}
+
+    def sigma(fn):
+        fn = jax.jit(jax.vmap(fn))
+        return {f: float(np.std(np.asarray(fn(u) - y))) * 1e6 for f, (u, y) in tests.items()}
+
+    def show(label, row, extra=""):
+        print(f"  {label:6s}" + "".join(f"{row[f]:14.1f}" for f in _data.FAMILIES) + extra, flush=True)
+
+    print("  sigma (um) " + "".join(f"{f[:13]:>14s}" for f in _data.FAMILIES) + f"   ({', '.join(_data.HELD_OUT)} held out)")
+    lm = sigma(fit_lifted_linear(train.u, train.y))
+    show("LM", lm)
+    if args.epochs:
+        model, last, best = train_on_samples(args.window, tuple(args.hidden), train, validation, args.epochs,
+                                             learning_rate=args.learning_rate)
+        nl = sigma(as_plant(model, base=_models._tracks))
+        show(f"W={args.window}", nl, f"   train {last * 1e6:.1f}, validation {best * 1e6:.1f} um; "
+             f"LM/NN held out {lm[_data.HELD_OUT[0]] / nl[_data.HELD_OUT[0]]:.1f}")
+    print(f"  {args.train_count} trajectories per family, {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
