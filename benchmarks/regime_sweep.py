@@ -21,7 +21,9 @@ the machine) and prints, per run:
 With ``--letters`` it then runs the chosen regime (``--eta0``, ``--noise``) on the other
 letters of the floor ablation: the 9 x 15 mm letter with sharp corners and at half size.
 Every row is one ``jaxilc reproduce`` run's numbers (``--eta0 --noise-std --scale
---rounding --realizations --iterations``).
+--rounding --realizations --iterations``); the letters' rows give the active-set solver all
+its slots (``--max-active 628``: with the default ones LM's QPs on these letters have too
+many active rows and its steps are rejected).
 """
 
 from __future__ import annotations
@@ -106,7 +108,7 @@ def main():
         for label, scale, rounding in (("9 x 15 mm, sharp corners", 1.0, 0.0),
                                        ("4.5 x 7.5 mm, sharp corners", 0.5, 0.0),
                                        ("9 x 15 mm, rounding 8", 1.0, 8.0)):
-            r = judge(chosen._replace(scale=scale, rounding=rounding))
+            r = judge(chosen._replace(scale=scale, rounding=rounding, max_active=2 * 314))
             print(row(f"{label} (eta0 {args.eta0:g}, {args.noise:g} um)", r, K), flush=True)
     print(f"total {time.perf_counter() - start:.0f} s")
 

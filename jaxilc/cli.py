@@ -38,6 +38,9 @@ def _add_reproduce(sub) -> None:
                    help=f"the letter's size relative to 9 x 15 mm (default {FULL.scale:g})")
     p.add_argument("--rounding", type=float, default=FULL.rounding,
                    help=f"the letter's corner rounding, samples of a Gaussian (default {FULL.rounding:g})")
+    p.add_argument("--max-active", type=int, default=None,
+                   help="slots of the active-set QP solver (default max(128, n/4)); a run that warns of rejected "
+                   "steps on a large or sharp letter needs more, up to the QP's 628 variables")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
 
 
@@ -51,7 +54,7 @@ def _reproduce(args, parser) -> None:
         realizations=base.realizations if args.realizations is None else args.realizations,
         iterations=base.iterations if args.iterations is None else args.iterations,
         truth=args.truth, noise_std=args.noise_std, eta0=args.eta0, c=args.c, seed=args.seed,
-        scale=args.scale, rounding=args.rounding,
+        scale=args.scale, rounding=args.rounding, max_active=args.max_active,
         c_grid=tuple(args.c_grid) if args.c_grid else base.c_grid)
     try:
         rep.check_settings(settings)

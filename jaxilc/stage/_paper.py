@@ -37,6 +37,7 @@ class Settings(NamedTuple):
     seed: int = 0
     scale: float = TARGET_SCALE  #: the letter's size, relative to 9 x 15 mm (:func:`jaxilc.stage.letter_r`)
     rounding: float = TARGET_ROUNDING  #: the letter's corner rounding, samples
+    max_active: int | None = None  #: slots of the active-set QP solver (None: its default, max(128, n/4)); raise it for letters whose QPs have more active rows
 
 
 FULL = Settings()
@@ -55,6 +56,8 @@ def check_settings(settings: Settings) -> Settings:
     if not settings.scale > 0:
         raise ValueError(f"scale must be positive, got {settings.scale}")
     check_nonnegative(as_array(settings.rounding, "rounding", ndim=0), "rounding")
+    if settings.max_active is not None:
+        check_int(settings.max_active, "max_active")
     _check_truth(settings.truth)
     return settings
 
@@ -171,6 +174,7 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
     say("initial inputs: constant velocity, time-optimal (LM), refined (NL1) ...")
     inits = {kind: stage.initial_input(kind, **letter) for kind in stage.INITIAL_INPUTS}
     K, R = settings.iterations, settings.realizations
+    solver = jaxilc.QPSolver("active_set", max_active=settings.max_active)
 
     # every LM study sweeps the whole grid of exponents, so that all four share one
     # compilation (LM's QPs cost little); the comparison studies keep the row of c
@@ -183,7 +187,7 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
         t0 = time.perf_counter()
         cs = grid_c if name == "LM" else (settings.c,)
         policy = jaxilc.SQPILC(problem, models[name], step_size=jaxilc.power_decay(settings.eta0, settings.c),
-                               jacobian=jacobians[name], constant_jacobian=name == "LM")
+                               jacobian=jacobians[name], constant_jacobian=name == "LM", solver=solver)
         res = jaxilc.study(policy, truth, inits[kind], iterations=K, realizations=R, noise_std=settings.noise_std,
                            seed=settings.seed, over=(lambda p: p.step_size.c, np.asarray(cs)))
         runs[group, name, kind] = res if group == "c_grid" else _row(res, cs.index(settings.c))
