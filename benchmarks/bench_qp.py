@@ -186,7 +186,7 @@ def jaxilc_split(policy, state, y, repeats):
     kept = state.kept
     bands = policy._bands(state.u.shape[1])
     if kept is None:
-        jac = jax.jit(policy._jacobian_at)
+        jac = jax.jit(lambda u: policy._jacobian_at(u))  # a closure: jit cannot hash the policy as a static self
         t_jac = median_time(lambda: jac(state.u), repeats)
     else:
         t_jac = 0.0
