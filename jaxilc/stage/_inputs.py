@@ -70,7 +70,7 @@ def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_I
         walk.append(d)
         d /= 2
     current, best = u0, None
-    for tube in walk + bounds:  # jacobian None: jax.jacfwd of the model
+    for tube, walking in [(t, True) for t in walk] + [(t, False) for t in bounds]:  # jacobian None: jacfwd
         prob = jaxilc.TrackingProblem(path, DT, Qa=1e-2, Ra=1.0, v_max=v_max, a_max=a_max,
                                       workspace=(path - tube, path + tube))
         policy = jaxilc.SQPILC(prob, model, step_size=1.0, **({} if jacobian is None else {"jacobian": jacobian}))
@@ -80,7 +80,7 @@ def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_I
         if not (solved and float(prob.constraint_violation(u)) <= 1e-9):
             break
         meets = float(jnp.abs(model(u) - path).max()) <= 1.01 * tube
-        if not meets and tube in bounds:
+        if not (meets or walking):
             break
         current = u  # a bound of the walk need not be met: it only leads the input inwards
         if meets:
