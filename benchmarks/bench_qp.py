@@ -1,6 +1,6 @@
 """Per-iteration cost of SQP-ILC on real workloads, and the same QPs solved by other stacks.
 
-Run: ``pip install -e ".[bench]" && python benchmarks/bench_qp.py [--repeats R] [--quick]``
+Run: ``pip install -e ".[bench]" && python benchmarks/bench_qp.py [--repeats R] [--quick] [--skip SOLVER ...]``
 
 Prints, all measured in this run (each timing: warm-up first, compiled, median of repeats):
 
@@ -41,6 +41,9 @@ EPS_OSQP = 1e-9
 ETA0, NOISE = stage.FULL.eta0, stage.FULL.noise_std  # the study's regime
 BIG = 1e20
 FAST = QPSolver("active_set")  # what "jaxilc" means in the tables (the condensed-form default)
+
+
+SKIP: set[str] = set()  #: comparison solvers left out (``--skip``)
 
 
 def median_time(fn, repeats: int) -> float:
@@ -222,12 +225,16 @@ def workload(name, policy, plant, u0, iterations, repeats, others=True, piqp_cou
         ref = clarabel(qp) if others else None
         results = {"jaxilc": (s["step"], s["x"])}
         if others:
-            results["CasADi+OSQP"] = casadi_osqp(policy, state, y, max(1, repeats // 3))
-            results["ProxSuite dense"] = proxsuite_dense(qp, max(1, repeats // 3))
-            results["OSQP kept"] = osqp_kept(qp, max(1, repeats // 3), new_matrices)
-            results["DAQP kept"] = daqp_kept(qp, repeats, new_matrices)
+            few = max(1, repeats // 3)
+            solvers = [("CasADi+OSQP", casadi_osqp, (policy, state, y, few)),
+                       ("ProxSuite dense", proxsuite_dense, (qp, few)),
+                       ("OSQP kept", osqp_kept, (qp, few, new_matrices)),
+                       ("DAQP kept", daqp_kept, (qp, repeats, new_matrices))]
             if i < piqp_count:
-                results["PIQP dense"] = piqp_dense(qp, 1)
+                solvers.append(("PIQP dense", piqp_dense, (qp, 1)))
+            for k, solve, solve_args in solvers:
+                if SKIP.isdisjoint({k.split()[0].split("+")[0]}):
+                    results[k] = solve(*solve_args)
         for k, (t, x) in results.items():
             rows[k].append(t)
             errs[k].append(np.nan if ref is None else np.abs(x - ref).max() / np.abs(ref).max())
@@ -285,11 +292,14 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--quick", action="store_true", help="3 iterations per workload, no N = 2000")
+    parser.add_argument("--skip", nargs="+", default=[], choices=("CasADi", "ProxSuite", "OSQP", "DAQP", "PIQP"),
+                        help="comparison solvers to leave out (each is named in the output as skipped)")
     args = parser.parse_args()
+    SKIP.update(args.skip)
     R, K = args.repeats, (3 if args.quick else 10)
     print(f"jaxilc {jaxilc.__version__}, {jax.devices()[0].platform}, median of {R} repeats; "
           f"jaxilc = {FAST.backend!r}; OSQP eps {EPS_OSQP:g} + polish; "
-          "errors vs Clarabel at 1e-12")
+          "errors vs Clarabel at 1e-12" + (f"; skipped: {', '.join(sorted(SKIP))}" if SKIP else ""))
 
     prob = stage.problem()
     nl2, lm, nl1 = stage.load_model("nl2"), stage.load_model("lm"), stage.load_model("nl1")

@@ -43,7 +43,7 @@ def main():
                 jax.block_until_ready(result.rms)
                 seconds = time.perf_counter() - t0
                 rms = np.asarray(result.rms) * 1e6
-                rejected = int(np.sum(~np.isin(np.asarray(result.status), (jaxilc.Status.SOLVED, jaxilc.Status.CONVERGED))))
+                rejected = int(jaxilc.Status.rejected(result.status).sum())
                 print(f"{start:17s} {name:5s} {eta0:4g} {slots or 'default':>7}  {rms[0]:7.1f} {rms[10]:7.1f} "
                       f"{rms[20]:7.1f} {rms[50]:8.2f}   {rejected:3d} of 50  {seconds / 50 * 1e3:7.0f}", flush=True)
 

@@ -1,7 +1,7 @@
 """What limits NL1/NL2's σ: the simulator's terms, the data's size, the network's width.
 
 Run: ``python benchmarks/model_limits.py [--set NAME=X,Y ...] [--train-count C]
-[--epochs E] [--window W] [--hidden H ...] [--learning-rate LR]``
+[--epochs E] [--window W] [--hidden H ...] [--learning-rate LR] [--memory]``
 
 Generates the identification data (:func:`jaxilc.stage.make_dataset`'s families, the
 trained ones) from the simulator with the given :class:`jaxilc.stage.StageParams` fields
@@ -11,7 +11,9 @@ per family on fresh trajectories; with ``--epochs`` > 0 it then trains a
 shipped ones start (standardised features, least-squares shortcut, ``y = u + MLP``) but
 with Adam on minibatches of 512 *samples* drawn from the precomputed windows of all
 trajectories (one epoch: every sample once), and prints its σ per family, its last
-training loss and best validation rms. Also prints the linearised closed loop's slowest
+training loss and best validation rms. ``--memory`` prints, per family, the share of the
+simulator's linearised input-output map (``dy/du - I`` along test trajectories) at lags a
+window of 40, 80 or 200 samples cannot see. Also prints the linearised closed loop's slowest
 time constant at rest and in motion (friction off): the memory a window must cover.
 Nothing here changes the shipped models.
 """
@@ -44,6 +46,25 @@ def slowest_time_constant(params) -> float:
     ev = np.linalg.eigvals(np.asarray(jax.jacfwd(flat_step)(jnp.zeros(12))))
     s = np.log(ev[np.abs(ev) > 1e-12].astype(complex)) / (DT / p.substeps)
     return -1.0 / s.real.max()
+
+
+def sensitivity_tail(params, tests, lags=(40, 80, 200), count=3) -> dict:
+    """Per family, the share of the linearised input-output map's energy that lies at lags of
+    at least ``lags`` samples: ``sum |J(t, s) - I|^2`` over ``t - s >= L`` divided by the sum
+    over ``t >= s``, with ``J = dy/du`` of the simulator along ``count`` test trajectories.
+    What a window of ``L`` samples cannot see, to first order."""
+    sim = stage.simulator(params)
+    shares = {}
+    for family, (u, _) in tests.items():
+        rows = []
+        for traj in u[:count]:
+            n = traj.shape[0]
+            J = np.asarray(jax.jacfwd(sim)(traj)).reshape(n, 2, n, 2) - np.einsum("ts,ij->tisj", np.eye(n), np.eye(2))
+            energy = (J**2).sum(axis=(1, 3))
+            lag = np.subtract.outer(np.arange(n), np.arange(n))
+            rows.append([energy[lag >= L].sum() / energy[lag >= 0].sum() for L in lags])
+        shares[family] = np.mean(rows, axis=0)
+    return shares
 
 
 def train_on_samples(window, hidden, train, validation, epochs, batch=512, learning_rate=3e-3):
@@ -96,6 +117,8 @@ def main():
     parser.add_argument("--window", type=int, default=80)
     parser.add_argument("--hidden", type=int, nargs="+", default=list(_models.DEFAULT_TRAINING.hidden))
     parser.add_argument("--learning-rate", type=float, default=3e-3, help="start of the cosine decay")
+    parser.add_argument("--memory", action="store_true",
+                        help="also print the share of the linearised map's energy at lags >= 40, 80, 200 samples")
     args = parser.parse_args()
     changes = {}
     for item in args.set:
@@ -120,6 +143,10 @@ def main():
     print("  sigma (um) " + "".join(f"{f[:13]:>14s}" for f in _data.FAMILIES) + f"   ({', '.join(_data.HELD_OUT)} held out)")
     lm = sigma(fit_lifted_linear(train.u, train.y))
     show("LM", lm)
+    if args.memory:
+        tail = sensitivity_tail(params, tests)
+        for i, L in enumerate((40, 80, 200)):
+            show(f">={L}", {f: 100 * v[i] for f, v in tail.items()}, "   % of |dy/du - I|^2 at lags >= L samples")
     if args.epochs:
         model, last, best = train_on_samples(args.window, tuple(args.hidden), train, validation, args.epochs,
                                              learning_rate=args.learning_rate)

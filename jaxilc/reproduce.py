@@ -141,8 +141,7 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     judged = findings(curves_xi, finals, spreads, grid_medians)
 
     say("prediction-error table ...")
-    ok = (jaxilc.Status.SOLVED, jaxilc.Status.CONVERGED)
-    rejected = {"/".join(job): int(np.sum(~np.isin(np.asarray(r.result.status), ok))) for job, r in runs.items()}
+    rejected = {"/".join(job): int(jaxilc.Status.rejected(r.result.status).sum()) for job, r in runs.items()}
     results = {
         "sigma_um": stage.sigma_table(),
         "rejected_steps": {"per_study": rejected, "of_steps_each": {"/".join(job): int(np.asarray(r.result.status).size)

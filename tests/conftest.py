@@ -1,5 +1,12 @@
 """Shared fixtures: strict JAX settings, a small linear plant and a small nonlinear one."""
 
+import os
+
+# The suite compiles hundreds of small programs and runs each a few times: XLA's backend
+# optimisation (LLVM) costs more than it saves here (about a third of a compile). The same
+# HLO runs either way; users keep the default level.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -157,6 +157,8 @@ def test_host_backend_failure_isolated_to_its_member(monkeypatch):
 def test_every_status_has_a_message():
     for status in jaxilc.Status:
         assert isinstance(status.message, str) and len(status.message) > 10
+    codes = np.array([[0, 6, 4], [5, 0, 1]])
+    np.testing.assert_array_equal(jaxilc.Status.rejected(codes), [[False, False, True], [True, False, True]])
 
 
 def test_bands_are_the_difference_rows(linear_system):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import enum
 
+import numpy as np
+
 
 class Status(enum.IntEnum):
     """Per-iteration status codes reported by the policy and by :func:`jaxilc.run`;
@@ -20,6 +22,12 @@ class Status(enum.IntEnum):
     @property
     def message(self) -> str:
         return _MESSAGES[self]
+
+    @staticmethod
+    def rejected(codes) -> np.ndarray:
+        """Which of ``codes`` (e.g. ``result.status``, any shape) are rejected steps: every
+        code but ``SOLVED`` and ``CONVERGED`` (the input stayed where it was)."""
+        return ~np.isin(np.asarray(codes), (Status.SOLVED, Status.CONVERGED))
 
 
 _MESSAGES = {
