@@ -43,9 +43,6 @@ BIG = 1e20
 FAST = QPSolver("active_set")  # what "jaxilc" means in the tables (the condensed-form default)
 
 
-SKIP: set[str] = set()  #: comparison solvers left out (``--skip``)
-
-
 def median_time(fn, repeats: int) -> float:
     jax.block_until_ready(fn())
     times = []
@@ -212,7 +209,8 @@ def jaxilc_split(policy, state, y, repeats):
                 "status": int(status), "active": active, "qp": _np(qp), "x": np.asarray(sol.x)}
 
 
-def workload(name, policy, plant, u0, iterations, repeats, others=True, piqp_count=2, new_matrices=False):
+def workload(name, policy, plant, u0, iterations, repeats, others=True, piqp_count=2, new_matrices=False,
+             skip=frozenset()):
     pairs = along_a_run(policy, plant, u0, iterations)
     rows = {k: [] for k in ("jaxilc", "CasADi+OSQP", "ProxSuite dense", "OSQP kept", "DAQP kept", "PIQP dense")}
     errs = {k: [] for k in rows}
@@ -226,14 +224,14 @@ def workload(name, policy, plant, u0, iterations, repeats, others=True, piqp_cou
         results = {"jaxilc": (s["step"], s["x"])}
         if others:
             few = max(1, repeats // 3)
-            solvers = [("CasADi+OSQP", casadi_osqp, (policy, state, y, few)),
-                       ("ProxSuite dense", proxsuite_dense, (qp, few)),
-                       ("OSQP kept", osqp_kept, (qp, few, new_matrices)),
-                       ("DAQP kept", daqp_kept, (qp, repeats, new_matrices))]
+            solvers = [("CasADi", "CasADi+OSQP", casadi_osqp, (policy, state, y, few)),
+                       ("ProxSuite", "ProxSuite dense", proxsuite_dense, (qp, few)),
+                       ("OSQP", "OSQP kept", osqp_kept, (qp, few, new_matrices)),
+                       ("DAQP", "DAQP kept", daqp_kept, (qp, repeats, new_matrices))]
             if i < piqp_count:
-                solvers.append(("PIQP dense", piqp_dense, (qp, 1)))
-            for k, solve, solve_args in solvers:
-                if SKIP.isdisjoint({k.split()[0].split("+")[0]}):
+                solvers.append(("PIQP", "PIQP dense", piqp_dense, (qp, 1)))
+            for short, k, solve, solve_args in solvers:
+                if short not in skip:
                     results[k] = solve(*solve_args)
         for k, (t, x) in results.items():
             rows[k].append(t)
@@ -295,11 +293,11 @@ def main():
     parser.add_argument("--skip", nargs="+", default=[], choices=("CasADi", "ProxSuite", "OSQP", "DAQP", "PIQP"),
                         help="comparison solvers to leave out (each is named in the output as skipped)")
     args = parser.parse_args()
-    SKIP.update(args.skip)
+    skip = frozenset(args.skip)
     R, K = args.repeats, (3 if args.quick else 10)
     print(f"jaxilc {jaxilc.__version__}, {jax.devices()[0].platform}, median of {R} repeats; "
           f"jaxilc = {FAST.backend!r}; OSQP eps {EPS_OSQP:g} + polish; "
-          "errors vs Clarabel at 1e-12" + (f"; skipped: {', '.join(sorted(SKIP))}" if SKIP else ""))
+          "errors vs Clarabel at 1e-12" + (f"; skipped: {', '.join(sorted(skip))}" if skip else ""))
 
     prob = stage.problem()
     nl2, lm, nl1 = stage.load_model("nl2"), stage.load_model("lm"), stage.load_model("nl1")
@@ -312,7 +310,7 @@ def main():
         for name, (model, kw) in models.items():
             policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(ETA0, 0.5), solver=FAST, **kw)
             summary[name, start] = workload(f"{name}, {start} start", policy, nl2, u0, K, R,
-                                            new_matrices=name != "LM")
+                                            new_matrices=name != "LM", skip=skip)
 
     print("\n2. rounded square at one speed, servo plant, binding a/j limits; the nonlinear model's "
           "Jacobian changes")
@@ -330,7 +328,7 @@ def main():
             growth[name, n] = workload(f"square, {name} model, N = {n}", policy, plant, target,
                                        2 if big else K, 1 if big else R, others=not big and n <= 314 or
                                        (n == 628 and not args.quick), piqp_count=1 if n <= 314 else 0,
-                                       new_matrices=name == "nonlinear")[0]
+                                       new_matrices=name == "nonlinear", skip=skip)[0]
     for name in ("nonlinear", "linear"):
         if (name, 628) in growth:
             print(f"  {name}: N = 628 costs {growth[name, 628] / growth[name, 314]:.1f}x N = 314"
