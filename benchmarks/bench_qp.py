@@ -34,7 +34,7 @@ import numpy as np
 import jaxilc
 from jaxilc import stage
 from jaxilc._qp import build_full
-from jaxilc._solver import QPSolver, _proxsuite, setup, solve_qp, solve_qp_from
+from jaxilc._solver import QPSolver, setup, solve_qp, solve_qp_from
 from jaxilc.demo import servo_plant
 
 EPS_OSQP = 1e-9
@@ -157,10 +157,13 @@ class KeptDAQP:
 
 
 def proxsuite_dense(qp, repeats):
-    cfg = QPSolver("proxsuite", eps_abs=1e-9, scaling=False)
-    warm = jaxilc.QPSolution(np.zeros_like(qp.q), qp.b, np.zeros_like(qp.l), np.zeros_like(qp.q))
-    t = median_time(lambda: _proxsuite.solve([qp], [warm], cfg), repeats)
-    return t, np.asarray(_proxsuite.solve([qp], [warm], cfg)[0][0].x)
+    """The reference backend as ``solve_qp`` runs it: Ruiz scaling in JAX, eps 1e-12, cold
+    (ProxSuite's own preconditioner on the raw QP at eps 1e-9 reaches MAX_ITER on NL1's
+    letter QPs: ``proxsuite_letter.py``)."""
+    qp = jax.tree_util.tree_map(jnp.asarray, qp)
+    solve = lambda: solve_qp(qp, QPSolver("proxsuite"))[0].x.block_until_ready()
+    t = median_time(solve, repeats)
+    return t, np.asarray(solve())
 
 
 def piqp_dense(qp, repeats):

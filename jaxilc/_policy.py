@@ -39,11 +39,8 @@ from jaxilc._qp import (
     Step,
     build_condensed,
     build_full,
-    ruiz_equilibrate,
-    scale_solution,
     step_from_condensed,
     step_from_full,
-    unscale_solution,
 )
 from jaxilc._schedules import Schedule, as_schedule, power_decay
 from jaxilc._solver import (
@@ -422,11 +419,7 @@ class SQPILC(Policy):
         qp, F = self.build_subproblem(state, y)
         warm = self._warm(state, u.size)
         working_set = None
-        if solver.scaling:
-            qp_s, scaling = ruiz_equilibrate(qp)
-            sol, status, iters, _ = solve_qp_from(qp_s, solver, scale_solution(warm, scaling), active=active)
-            sol = unscale_solution(sol, scaling)
-        elif solver.in_xla:
+        if solver.in_xla and not solver.scaling:
             kept = None if state.kept is None else state.kept.setup
             start = state.working_set if kept is not None and solver.warm_start else None
             sol, status, iters, working_set = solve_qp_from(

@@ -148,7 +148,7 @@ def test_host_backend_failure_isolated_to_its_member(monkeypatch):
 
     monkeypatch.setattr(_proxsuite, "solve", flaky)
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *qps)
-    solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-10)
+    solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-10, scaling=False)  # the bad member is known by its raw q
     sol, status, _ = jax.vmap(lambda q: jaxilc.solve_qp(q, solver))(stacked)
     assert list(np.asarray(status)) == [0, jaxilc.Status.SOLVER_ERROR, 0]
     assert np.all(np.isfinite(np.asarray(sol.x[0]))) and np.all(np.isfinite(np.asarray(sol.x[2])))

@@ -83,12 +83,58 @@ def test_scaling_changes_nothing_but_the_path(linear_system):
         assert 0.5 < norms.min() and norms.max() < 2.0
     solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-11, max_iter=100_000, warm_start=False)
     sol_s, st_s, _it_s = jaxilc.solve_qp(scaled, solver)
-    sol_u, st_u, _it_u = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-7, max_iter=100_000, warm_start=False))
+    raw_solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-7, max_iter=100_000, warm_start=False, scaling=False)
+    sol_u, st_u, _it_u = jaxilc.solve_qp(qp, raw_solver)
     assert int(st_s) == int(st_u) == jaxilc.Status.SOLVED
     x_s = jaxilc.unscale_solution(sol_s, s).x
     np.testing.assert_allclose(x_s, sol_u.x, rtol=1e-5, atol=1e-5 * float(jnp.abs(x_s).max()))
     stat, _, prim = _kkt_residual(qp, jaxilc.unscale_solution(sol_s, s))
     assert stat < 1e-8 and prim < 1e-9
+
+
+@pytest.mark.parametrize("backend", ["proxsuite", "clarabel", "active_set"])
+def test_solve_qp_hands_the_solver_the_equilibrated_qp_when_scaling(linear_system, monkeypatch, backend):
+    problem, u, p, y, F, R = _setting(linear_system, seed=3)
+    qp = build_condensed(problem, u, p, y, F, R)
+    from jaxilc import _solver
+    from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
+
+    seen = []
+    if backend == "active_set":  # runs inside XLA: record the rows it runs on from there
+        original = _active_set.solve
+
+        def spy(qp, *a, **k):
+            jax.debug.callback(lambda C: seen.append(jaxilc.QP(*[None] * 4, C, *[None] * 4)), qp.C)
+            return original(qp, *a, **k)
+
+        monkeypatch.setattr(_active_set, "solve", spy)
+        _solver._solve_jitted.clear_cache()  # a program compiled before the spy would not call it
+    else:
+        module = _proxsuite if backend == "proxsuite" else _qpsolvers
+        original = module.solve
+        monkeypatch.setattr(module, "solve", lambda problems, *a: seen.extend(problems) or original(problems, *a))
+    ref, st_ref, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("clarabel", eps_abs=1e-12, scaling=False))
+    seen.clear()
+    got, st, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(backend, eps_abs=1e-10 if backend != "active_set" else None,
+                                                     scaling=True))
+    assert int(st) == int(st_ref) == jaxilc.Status.SOLVED
+    row_norms = np.abs(np.asarray(seen[0].C)).max(1)
+    assert np.abs(np.asarray(qp.C)).max(1).max() > 1e5 and 0.5 < row_norms.min() and row_norms.max() < 2.0
+    np.testing.assert_allclose(got.x, ref.x, rtol=1e-6, atol=1e-6 * float(jnp.abs(ref.x).max()))
+    seen.clear()
+    jaxilc.solve_qp(qp, jaxilc.QPSolver(backend, scaling=False))
+    np.testing.assert_array_equal(np.asarray(seen[0].C), np.asarray(qp.C))
+
+
+def test_a_kept_setup_or_bands_with_scaling_is_refused(linear_system):
+    problem, u, p, y, F, R = _setting(linear_system)
+    qp = build_condensed(problem, u, p, y, F, R)
+    from jaxilc._solver import Bands, setup
+
+    bands = Bands((1, 2, 3), 2, problem.dt)
+    for extra in ({"bands": bands}, {"kept": setup(qp, bands)}):
+        with pytest.raises(ValueError, match="scaling=False"):
+            jaxilc.solve_qp(qp, jaxilc.QPSolver("active_set", scaling=True), **extra)
 
 
 def test_proxsuite_matches_clarabel(linear_system):

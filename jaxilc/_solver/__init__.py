@@ -36,7 +36,7 @@ import numpy as np
 
 from jaxilc import _linalg
 from jaxilc._checks import check_int
-from jaxilc._qp import QP, QPSolution
+from jaxilc._qp import QP, QPSolution, ruiz_equilibrate, scale_solution, unscale_solution
 from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
 from jaxilc._solver._active_set import Bands, Setup, WorkingSet, empty_working_set, setup, slots
 from jaxilc._solver._status import Status
@@ -70,7 +70,9 @@ class QPSolver:
             feasible one: the answer does not depend on it. For ProxSuite (default off;
             single box-free QPs only) it saved ~25% of the iterations on the tests'
             problems but left errors of 1e-9 m in u where a cold start gives 1e-13.
-        scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`).
+        scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`,
+            in :func:`solve_qp` itself; the solution is mapped back exactly). A kept set-up,
+            bands or a working set need it off: they describe the QP as given.
             Default: on for the host backends (first-order and interior methods need it),
             off for ``"active_set"``, which normalises its rows itself and whose linear
             algebra does not depend on the column scaling.
@@ -343,10 +345,16 @@ def solve_qp_from(qp: QP, solver, warm=None, *, kept=None, bands=None, active=No
     """:func:`solve_qp` that also starts from, and returns, a :class:`WorkingSet` (the
     ``"active_set"`` backend with a ``kept`` set-up: the previous QP's final active set and
     its factor; ``None`` otherwise, and for the other backends)."""
+    cfg = as_solver(solver)
+    if cfg.scaling and (kept is not None or bands is not None or start is not None):
+        raise ValueError(
+            "kept, bands and start describe the QP as given, not its Ruiz-scaled copy: "
+            "pass them with QPSolver(..., scaling=False)"
+        )
     if warm is None:
         warm = QPSolution.zeros_like(qp)
     active = jnp.ones((), bool) if active is None else jnp.asarray(active, bool)
-    return _solve_jitted(as_solver(solver), bands, qp, warm, kept, active, start)
+    return _solve_jitted(cfg, bands, qp, warm, kept, active, start)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))  # a loop of eager calls compiles once
@@ -356,7 +364,12 @@ def _solve_jitted(cfg, bands, qp, warm, kept, active, start):
         kept = jax.lax.stop_gradient(kept)
     if start is not None:
         start = jax.lax.stop_gradient(start)
+    if cfg.scaling:  # the solver sees the equilibrated QP; the answer is mapped back exactly
+        qp, scaling = ruiz_equilibrate(qp)
+        warm = scale_solution(warm, scaling)
     sol, status, iters, working_set = _solve_diff(cfg, bands, qp, warm, kept, active, start)
+    if cfg.scaling:
+        sol = unscale_solution(sol, scaling)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in sol]))
     status = jnp.where(finite, status.astype(jnp.int32), jnp.int32(Status.SOLVER_ERROR))
     return sol, status, iters.astype(jnp.int32), working_set
