@@ -30,29 +30,35 @@ def final_rms(problem, plant, model, *, eta0=0.7, c=0.5, qa=1e6, u0=None, formul
     return jaxilc.run(policy, plant, u0, K).rms[-1]
 
 
-@pytest.mark.parametrize("name,x0,h", [("eta0", 0.7, 1e-5), ("c", 0.5, 1e-5), ("qa", 1e6, 10.0)])
-def test_grad_of_final_rms_wrt_schedule_and_weight(setting, name, x0, h):
+def _check_against_fd(f, x0, steps, names):
+    """jax.grad of ``f`` in every argument at ``x0`` against central differences (one
+    compiled ``f`` and one compiled gradient serve every argument)."""
+    grads = jax.grad(f, argnums=tuple(range(len(x0))))(*x0)
+    for i, (h, name) in enumerate(zip(steps, names)):
+        shifted = [list(x0), list(x0)]
+        shifted[0][i] += h
+        shifted[1][i] -= h
+        fd = (f(*shifted[0]) - f(*shifted[1])) / (2 * h)
+        assert abs(float(fd)) > 0, name
+        np.testing.assert_allclose(grads[i], fd, rtol=1e-4, err_msg=name)
+
+
+def test_grad_of_final_rms_wrt_schedule_and_weight(setting):
     problem, plant, model = setting
-    f = jax.jit(lambda x: final_rms(problem, plant, model, **{name: x}))  # f(x ± h): one compile
-    g = jax.grad(f)(x0)
-    fd = _fd(f, x0, h)
-    assert abs(float(fd)) > 0
-    np.testing.assert_allclose(g, fd, rtol=1e-4)
+    f = jax.jit(lambda eta0, c, qa: final_rms(problem, plant, model, eta0=eta0, c=c, qa=qa))
+    _check_against_fd(f, (0.7, 0.5, 1e6), (1e-5, 1e-5, 10.0), ("eta0", "c", "qa"))
 
 
 def test_grad_wrt_u0_and_model_parameter(setting):
     problem, plant, _ = setting
     direction = jnp.asarray(np.random.default_rng(0).standard_normal(problem.target.shape)) * 1e-4
-    f = jax.jit(lambda t: final_rms(problem, plant, plant, u0=problem.target + t * direction))
-    np.testing.assert_allclose(jax.grad(f)(0.0), _fd(f, 0.0, 1e-3), rtol=1e-4)
 
     @jax.jit
-    def with_friction(fc):
+    def f(t, fc):  # the start moved along a direction, and the model's friction
         model = servo_plant(problem.dt, omega_n=2 * np.pi * 8.0, friction=fc, v_s=0.01, coupling=0.0)
-        return final_rms(problem, plant, model)
+        return final_rms(problem, plant, model, u0=problem.target + t * direction)
 
-    g = jax.grad(with_friction)(0.2)
-    np.testing.assert_allclose(g, _fd(with_friction, 0.2, 1e-5), rtol=1e-4)
+    _check_against_fd(f, (0.0, 0.2), (1e-3, 1e-5), ("u0", "friction"))
 
 
 def test_grad_through_the_full_form_matches_condensed(setting):
