@@ -96,7 +96,6 @@ def test_scaling_changes_nothing_but_the_path(linear_system):
 def test_solve_qp_hands_the_solver_the_equilibrated_qp_when_scaling(linear_system, monkeypatch, backend):
     problem, u, p, y, F, R = _setting(linear_system, seed=3)
     qp = build_condensed(problem, u, p, y, F, R)
-    from jaxilc import _solver
     from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
 
     seen = []
@@ -108,21 +107,21 @@ def test_solve_qp_hands_the_solver_the_equilibrated_qp_when_scaling(linear_syste
             return original(qp, *a, **k)
 
         monkeypatch.setattr(_active_set, "solve", spy)
-        _solver._solve_jitted.clear_cache()  # a program compiled before the spy would not call it
     else:
         module = _proxsuite if backend == "proxsuite" else _qpsolvers
         original = module.solve
         monkeypatch.setattr(module, "solve", lambda problems, *a: seen.extend(problems) or original(problems, *a))
     ref, st_ref, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("clarabel", eps_abs=1e-12, scaling=False))
     seen.clear()
-    got, st, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(backend, eps_abs=1e-10 if backend != "active_set" else None,
-                                                     scaling=True))
+    # an iteration limit no other test uses: a program of its own, traced with the spy
+    unique = {"max_iter": 9_973, "eps_abs": 1e-10 if backend != "active_set" else None}
+    got, st, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(backend, scaling=True, **unique))
     assert int(st) == int(st_ref) == jaxilc.Status.SOLVED
     row_norms = np.abs(np.asarray(seen[0].C)).max(1)
     assert np.abs(np.asarray(qp.C)).max(1).max() > 1e5 and 0.5 < row_norms.min() and row_norms.max() < 2.0
     np.testing.assert_allclose(got.x, ref.x, rtol=1e-6, atol=1e-6 * float(jnp.abs(ref.x).max()))
     seen.clear()
-    jaxilc.solve_qp(qp, jaxilc.QPSolver(backend, scaling=False))
+    jaxilc.solve_qp(qp, jaxilc.QPSolver(backend, scaling=False, **unique))
     np.testing.assert_array_equal(np.asarray(seen[0].C), np.asarray(qp.C))
 
 
