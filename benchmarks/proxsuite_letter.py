@@ -58,5 +58,6 @@ def main():
             print(f"QP {i}: {label:42s} {seconds * 1e3:9.1f} ms, {int(iters):6d} iterations, "
                   f"{jaxilc.Status(int(status)).name}, err {err:.1e} (vs {against})", flush=True)
 
+
 if __name__ == "__main__":
     main()

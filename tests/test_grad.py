@@ -12,10 +12,6 @@ K = 3
 SOLVERS = {"condensed": jaxilc.QPSolver("active_set"), "full": jaxilc.QPSolver("proxsuite", eps_abs=1e-12)}
 
 
-def _fd(f, x, h):
-    return (f(x + h) - f(x - h)) / (2 * h)
-
-
 @pytest.fixture
 def setting(nonlinear_system):
     problem, plant, model = nonlinear_system
