@@ -102,6 +102,15 @@ def test_a_large_active_set_and_too_few_slots():
     np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
     _, status, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("active_set", max_active=64))
     assert int(status) == jaxilc.Status.SOLVER_ERROR
+    # started from the answer's multipliers (the set-up solves for the rows a chunk at a
+    # time), alone and in a batch beside a cold start: no iteration, the same answer
+    hot, status, iters = jaxilc.solve_qp(qp, "active_set", sol)
+    assert int(status) == jaxilc.Status.SOLVED and int(iters) == 0
+    np.testing.assert_allclose(hot.x, sol.x, rtol=1e-9, atol=1e-12)
+    warm = jax.tree_util.tree_map(lambda a: jnp.stack([a, jnp.zeros_like(a)]), sol)
+    batch, status, iters = jax.vmap(lambda w: jaxilc.solve_qp(qp, "active_set", w))(warm)
+    assert np.all(np.asarray(status) == jaxilc.Status.SOLVED) and int(iters[0]) == 0 < int(iters[1])
+    np.testing.assert_allclose(batch.x, np.stack([sol.x, sol.x]), rtol=1e-9, atol=1e-12)
 
 
 def test_failures_are_reported():

@@ -277,11 +277,37 @@ def _masked(S, used):
     return jnp.where(both, S, 0.0) + jnp.diag(jnp.where(used, 0.0, 1.0))
 
 
-def _solve_rows(kept: Setup, rows: _Rows, idx, scale, N):
-    """:math:`(P + \rho I)^{-1} N^\top` for the rows ``N = scale · rows[idx]``: gathered
-    from the kept Gram matrix where there is one, else solved."""
-    if kept.gram is None:
+# columns of H N^T solved at a time (a per-QP set-up): a cold start solves for the rows it
+# starts with, not for every slot
+CHUNK = 16
+
+
+def _solve_leading(kept: Setup, N, count):
+    r""":math:`(P + \rho I)^{-1} N^\top` ``(n, k)`` for rows ``N`` ``(k, n)`` that are zero
+    after the first ``count``: two triangular solves for ``CHUNK`` columns at a time, up to
+    ``count`` (the used slots lead), the other columns zero."""
+    k, n = N.shape
+    if k <= CHUNK:
         return kept.solve_P(N.T)
+    chunks = -(-k // CHUNK)
+    padded = jnp.zeros((chunks * CHUNK, n), N.dtype).at[:k].set(N)
+
+    def solve_chunk(c):
+        i, Y = c
+        block = jax.lax.dynamic_slice_in_dim(padded, i * CHUNK, CHUNK)
+        return i + 1, jax.lax.dynamic_update_slice_in_dim(Y, kept.solve_P(block.T), i * CHUNK, axis=1)
+
+    init = (jnp.int32(0), jnp.zeros((n, chunks * CHUNK), N.dtype))
+    _, Y = jax.lax.while_loop(lambda c: c[0] * CHUNK < count, solve_chunk, init)
+    return Y[:, :k]
+
+
+def _solve_rows(kept: Setup, rows: _Rows, idx, scale, N, count=None):
+    """:math:`(P + \rho I)^{-1} N^\top` for the rows ``N = scale · rows[idx]``: gathered
+    from the kept Gram matrix where there is one, else solved (only for the first
+    ``count`` rows where the others are zero)."""
+    if kept.gram is None:
+        return kept.solve_P(N.T) if count is None else _solve_leading(kept, N, count)
     cols, coefs = rows.atoms(idx)
     n = N.shape[1]
     return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
@@ -422,7 +448,8 @@ def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
     idx = jnp.where(used, idx, -1).astype(jnp.int32)
     side = jnp.where(warm_z[jnp.maximum(idx, 0)] > 0, 1.0, -1.0)
     NA = rows.normals(idx, side, kept.norms)
-    Y = _solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0), NA)
+    Y = _solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0), NA,
+                    count=jnp.sum(used))
     S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
     return WorkingSet(idx, side, jnp.diagonal(S), _factor(S, used), Y.T if kept.gram is None else None)
 
@@ -448,7 +475,8 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     elif kept.gram is not None:
         start = start._replace(Y=None)  # products with the slots use the shared H
     elif start.Y is None:
-        start = start._replace(Y=kept.solve_P(rows.normals(start.idx, start.side, kept.norms).T).T)
+        NA = rows.normals(start.idx, start.side, kept.norms)
+        start = start._replace(Y=_solve_leading(kept, NA, jnp.sum(start.idx >= 0)).T)
     inner = functools.partial(_solve_definite, qp, kept, rows, rtol=rtol)
     prox = kept.rho > 0
 
