@@ -1,17 +1,23 @@
 """Single runs of the study's letter at η0 = 0.3 and η0 = 1, with the active-set solver's
 default slots and with all of them: rms, rejected steps and time per iteration.
 
-Run: ``python benchmarks/eta0_single_runs.py``
+Run: ``python benchmarks/eta0_single_runs.py [--working-sets]``
 
 NL2 as the machine, c = 0.5, 5 µm noise, one realization, 50 iterations, from the
 constant-velocity and the time-optimal starts, LM and NL1 derivatives. Each run is jitted,
 warmed up once (another noise seed) and then timed. With η0 = 1, LM's QPs after the first
 full step have more active rows than the default slots (``max(128, n/4)``): the steps are
 rejected (``Status.SOLVER_ERROR``) unless ``QPSolver("active_set", max_active=n)``.
+
+``--working-sets`` prints instead, for LM's first 8 steps from the constant-velocity start
+with all slots (η0 = 0.3 and 1, seed 0), each QP's active rows, active-set iterations and
+time, and how many of its active rows were active in the last QP on the same side (what a
+hot start keeps) and on the other side.
 """
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import jax
@@ -20,6 +26,36 @@ import numpy as np
 import jaxilc
 from jaxilc import stage
 from jaxilc.stage._paper import machine
+
+
+def working_sets(steps=8):
+    s = stage.FULL
+    letter = {"scale": s.scale, "rounding": s.rounding}
+    problem, truth = stage.problem(**letter), machine(s.truth)
+    u0 = stage.initial_input("constant_velocity", **letter)
+    measure = jax.jit(lambda u, k: truth(u) + s.noise_std * jax.random.normal(k, u.shape))
+    print("eta0 step   ms  iterations  active  same side  other side")
+    for eta0 in (0.3, 1.0):
+        policy = jaxilc.SQPILC(problem, stage.load_model("lm"), step_size=jaxilc.power_decay(eta0, 0.5),
+                               jacobian=stage.load_jacobian("lm"), constant_jacobian=True,
+                               solver=jaxilc.QPSolver("active_set", max_active=problem.target.size))
+        step = jax.jit(lambda state, y, policy=policy: policy.step(state, y))
+        key = jax.random.key(0)
+        y = measure(u0, key)
+        state, last = policy.init(u0, y), {}
+        for i in range(steps):
+            t0 = time.perf_counter()
+            state, info = step(state, y)
+            jax.block_until_ready(state.u)
+            ms = (time.perf_counter() - t0) * 1e3  # step 1 includes the compile
+            ws = state.working_set
+            now = {int(r): int(side) for r, side in zip(np.asarray(ws.idx), np.asarray(ws.side)) if r >= 0}
+            same = sum(last.get(r) == side for r, side in now.items())
+            other = sum(r in last and last[r] != side for r, side in now.items())
+            print(f"{eta0:4g} {i + 1:4d} {ms:5.0f} {int(info.qp_iterations):11d} {len(now):7d} {same:10d} {other:11d}",
+                  flush=True)
+            last = now
+            y = measure(policy.input(state), jax.random.fold_in(key, i + 1))
 
 
 def main():
@@ -49,4 +85,6 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--working-sets", action="store_true", help="the active sets of LM's first steps instead")
+    working_sets() if parser.parse_args().working_sets else main()
