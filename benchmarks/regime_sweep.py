@@ -1,7 +1,8 @@
 """The paper's regime, inferred: the study under every η0 × noise level (and on other
 letters), the regime's signs and every finding's verdict per run.
 
-Run: ``python benchmarks/regime_sweep.py [--realizations R] [--iterations K] [--sweep-eta0 E ...] [--letters]``
+Run: ``python benchmarks/regime_sweep.py [--realizations R] [--iterations K] [--sweep-eta0 E ...]
+[--sweep-noise S ...] [--c-grid C ...] [--max-active M] [--letters]``
 
 The paper gives neither the first step size η0 nor the noise level. Its figures imply a
 regime: convergence over tens of iterations (it shows 10 and 50), differences between the
@@ -18,7 +19,9 @@ the machine) and prints, per run:
   (above 1: small c hurts the steady state);
 - every finding of :func:`jaxilc.stage.findings`: ``Y`` reproduced, ``-`` not.
 
-With ``--letters`` it then runs the chosen regime (``--eta0``, ``--noise``) on the other
+``--sweep-noise`` (µm), ``--c-grid`` and ``--max-active`` (the active-set solver's slots;
+``628``: all of them, which η0 = 1 needs: see docs/reproduction.md) make a smaller or a
+solvable sweep. With ``--letters`` it then runs the chosen regime (``--eta0``, ``--noise``) on the other
 letters of the floor ablation: the 9 x 15 mm letter with sharp corners and at half size.
 Every row is one ``jaxilc reproduce`` run's numbers (``--eta0 --noise-std --scale
 --rounding --realizations --iterations``); the letters' rows give the active-set solver all
@@ -87,11 +90,16 @@ def main():
     parser.add_argument("--eta0", type=float, default=stage.FULL.eta0, help="the chosen regime's eta0")
     parser.add_argument("--sweep-eta0", type=float, nargs="+", default=[0.1, 0.3, 1.0],
                         help="the eta0 values of the sweep (default 0.1 0.3 1)")
+    parser.add_argument("--sweep-noise", type=float, nargs="+", default=[1.0, 5.0, 10.0],
+                        help="the noise levels of the sweep, um (default 1 5 10)")
+    parser.add_argument("--c-grid", type=float, nargs="+", default=list(stage.FULL.c_grid),
+                        help="the exponents of the c grid (COMPARE_C are always added)")
+    parser.add_argument("--max-active", type=int, default=None, help="the active-set solver's slots in the sweep")
     parser.add_argument("--noise", type=float, default=stage.FULL.noise_std * 1e6, help="the chosen noise, um")
     args = parser.parse_args()
     K = args.iterations
     base = stage.FULL._replace(realizations=args.realizations, iterations=K,
-                               c_grid=tuple(sorted({*stage.FULL.c_grid, *COMPARE_C})))
+                               c_grid=tuple(sorted({*args.c_grid, *COMPARE_C})))
     header = (f"{'run':34s} {'settle':>6s} {'c@10':>7s} {'c@' + str(K):>7s} {'small c':>7s} {'LM (um)':>8s} "
               f"{'NL1 (um)':>8s}  " + " ".join(SHORT))
     print(f"NL2 as the machine, R = {args.realizations}, K = {K}, c grid {list(base.c_grid)}; "
@@ -100,8 +108,8 @@ def main():
     start = time.perf_counter()
     if not args.only_letters:
         for eta0 in args.sweep_eta0:
-            for noise in (1.0, 5.0, 10.0):
-                r = judge(base._replace(eta0=eta0, noise_std=noise * 1e-6))
+            for noise in args.sweep_noise:
+                r = judge(base._replace(eta0=eta0, noise_std=noise * 1e-6, max_active=args.max_active))
                 print(row(f"eta0 {eta0:g}, noise {noise:g} um", r, K), flush=True)
     if args.letters or args.only_letters:
         chosen = base._replace(eta0=args.eta0, noise_std=args.noise * 1e-6)

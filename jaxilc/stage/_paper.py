@@ -148,7 +148,9 @@ def _row(res, i: int):
 class Studies(NamedTuple):
     """What :func:`run_studies` returns: the problem, the machine, the initial inputs, the
     :class:`jaxilc.StudyResult` per job ``(group, model, initial input)`` and each job's
-    seconds."""
+    seconds. ``("c_grid", "LM", "time_optimal")`` is the whole grid of the time-optimal LM
+    study, whose row of ``c`` is ``("inits", "LM", "time_optimal")``: one run, its seconds
+    counted there (0 for the grid)."""
 
     problem: object
     truth: object
@@ -176,12 +178,12 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
     K, R = settings.iterations, settings.realizations
     solver = jaxilc.QPSolver("active_set", max_active=settings.max_active)
 
-    # every LM study sweeps the whole grid of exponents, so that all four share one
-    # compilation (LM's QPs cost little); the comparison studies keep the row of c
+    # every LM study sweeps the whole grid of exponents, so that all three share one
+    # compilation (LM's QPs cost little); the comparison studies keep the row of c, and the
+    # time-optimal one's whole grid is the c-grid figure's
     grid_c = tuple(sorted({settings.c, *settings.c_grid, *COMPARE_C}))
     jobs = [("init_xi", name, "constant_velocity") for name in models]
     jobs += [("inits", name, kind) for name in models for kind in ("time_optimal", "refined")]
-    jobs += [("c_grid", "LM", "time_optimal")]
     runs, timings = {}, {}
     for group, name, kind in tqdm.tqdm(jobs, desc="studies", unit="study", disable=not progress):
         t0 = time.perf_counter()
@@ -190,9 +192,12 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
                                jacobian=jacobians[name], constant_jacobian=name == "LM", solver=solver)
         res = jaxilc.study(policy, truth, inits[kind], iterations=K, realizations=R, noise_std=settings.noise_std,
                            seed=settings.seed, over=(lambda p: p.step_size.c, np.asarray(cs)))
-        runs[group, name, kind] = res if group == "c_grid" else _row(res, cs.index(settings.c))
+        runs[group, name, kind] = _row(res, cs.index(settings.c))
+        if (name, kind) == ("LM", "time_optimal"):
+            runs["c_grid", name, kind] = res
         timings[f"{group}/{name}/{kind}"] = round(time.perf_counter() - t0, 2)
-        say(f"  {group:8s} {name:4s} {kind:18s} c={runs[group, name, kind].values.tolist()}: final median rms "
-            f"{runs[group, name, kind].summary.median[:, -1].min() * 1e6:.2f} um ({timings[f'{group}/{name}/{kind}']:.0f} s)")
+        say(f"  {group:8s} {name:4s} {kind:18s} c={settings.c}: final median rms "
+            f"{runs[group, name, kind].summary.median[0, -1] * 1e6:.2f} um ({timings[f'{group}/{name}/{kind}']:.0f} s)")
+    timings["c_grid/LM/time_optimal"] = 0.0
 
     return Studies(problem, truth, inits, runs, timings)
