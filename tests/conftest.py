@@ -7,8 +7,9 @@ import os
 # third of a compile), and its CPU "fusion emitters" compile an SQP loop about twice as slowly
 # as the older elemental emitters (run_loop 4.8 -> 2.2 s; test_run.py 117 -> 79 s). The same
 # optimised HLO runs either way; users keep XLA's defaults.
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+).strip()
 
 import jax
 import jax.numpy as jnp
