@@ -38,6 +38,7 @@ class Settings(NamedTuple):
     scale: float = TARGET_SCALE  #: the letter's size, relative to 9 x 15 mm (:func:`jaxilc.stage.letter_r`)
     rounding: float = TARGET_ROUNDING  #: the letter's corner rounding, samples
     max_active: int | None = None  #: slots of the active-set QP solver (None: its default, max(128, n/4)); raise it for letters whose QPs have more active rows
+    batch_size: int | None = None  #: members of a study run at once (None: all; see :func:`jaxilc.study`); small chunks pay where QPs have hundreds of active rows
 
 
 FULL = Settings()
@@ -56,8 +57,9 @@ def check_settings(settings: Settings) -> Settings:
     if not settings.scale > 0:
         raise ValueError(f"scale must be positive, got {settings.scale}")
     check_nonnegative(as_array(settings.rounding, "rounding", ndim=0), "rounding")
-    if settings.max_active is not None:
-        check_int(settings.max_active, "max_active")
+    for name in ("max_active", "batch_size"):
+        if getattr(settings, name) is not None:
+            check_int(getattr(settings, name), name)
     _check_truth(settings.truth)
     return settings
 
@@ -191,7 +193,8 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
         policy = jaxilc.SQPILC(problem, models[name], step_size=jaxilc.power_decay(settings.eta0, settings.c),
                                jacobian=jacobians[name], constant_jacobian=name == "LM", solver=solver)
         res = jaxilc.study(policy, truth, inits[kind], iterations=K, realizations=R, noise_std=settings.noise_std,
-                           seed=settings.seed, over=(lambda p: p.step_size.c, np.asarray(cs)))
+                           seed=settings.seed, over=(lambda p: p.step_size.c, np.asarray(cs)),
+                           batch_size=settings.batch_size)
         runs[group, name, kind] = _row(res, cs.index(settings.c))
         if (name, kind) == ("LM", "time_optimal"):
             runs["c_grid", name, kind] = res
