@@ -1,7 +1,7 @@
 """Single runs of the study's letter at η0 = 0.3 and η0 = 1, with the active-set solver's
 default slots and with all of them: rms, rejected steps and time per iteration.
 
-Run: ``python benchmarks/eta0_single_runs.py [--working-sets]``
+Run: ``python benchmarks/eta0_single_runs.py [--working-sets | --widths [K]]``
 
 NL2 as the machine, c = 0.5, 5 µm noise, one realization, 50 iterations, from the
 constant-velocity and the time-optimal starts, LM and NL1 derivatives. Each run is jitted,
@@ -13,6 +13,12 @@ rejected (``Status.SOLVER_ERROR``) unless ``QPSolver("active_set", max_active=n)
 with all slots (η0 = 0.3 and 1, seed 0), each QP's active rows, active-set iterations and
 time, and how many of its active rows were active in the last QP on the same side (what a
 hot start keeps) and on the other side.
+
+``--widths K`` times instead one LM study at η0 = 1 with all slots (constant-velocity start,
+2 realizations × c in {0.2, 0.5, 0.9}, K iterations, default 10) batched (the default) and
+with ``jaxilc.study(width=w)`` for w = 1, 2, each compiled and run once beforehand (another
+seed), one after another in this process; it prints the seconds and the largest difference
+of the rms curves from the batched study's.
 """
 
 from __future__ import annotations
@@ -58,6 +64,32 @@ def working_sets(steps=8):
             y = measure(policy.input(state), jax.random.fold_in(key, i + 1))
 
 
+def widths(K=10):
+    s = stage.FULL
+    letter = {"scale": s.scale, "rounding": s.rounding}
+    problem, truth = stage.problem(**letter), machine(s.truth)
+    u0 = stage.initial_input("constant_velocity", **letter)
+    policy = jaxilc.SQPILC(problem, stage.load_model("lm"), step_size=jaxilc.power_decay(1.0, 0.5),
+                           jacobian=stage.load_jacobian("lm"), constant_jacobian=True,
+                           solver=jaxilc.QPSolver("active_set", max_active=problem.target.size))
+    over = (lambda p: p.step_size.c, np.array([0.2, 0.5, 0.9]))
+
+    def study(width, seed):
+        return jaxilc.study(policy, truth, u0, iterations=K, realizations=2, noise_std=s.noise_std, seed=seed,
+                            over=over, width=width)
+
+    print(f"LM, eta0 = 1, all slots, 2 realizations x 3 c, {K} iterations")
+    batched = None
+    for width in (None, 1, 2):
+        study(width, 1)  # compile and warm up
+        t0 = time.perf_counter()
+        rms = study(width, 0).result.rms
+        seconds = time.perf_counter() - t0
+        batched = rms if batched is None else batched
+        print(f"width {width or 'all (6)':>8}: {seconds:7.1f} s   largest rms difference from the batched study "
+              f"{np.abs(rms - batched).max() * 1e6:.2e} um", flush=True)
+
+
 def main():
     s = stage.FULL
     letter = {"scale": s.scale, "rounding": s.rounding}
@@ -87,4 +119,12 @@ def main():
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--working-sets", action="store_true", help="the active sets of LM's first steps instead")
-    working_sets() if parser.parse_args().working_sets else main()
+    parser.add_argument("--widths", type=int, nargs="?", const=10, default=None, metavar="K",
+                        help="time a study at eta0 = 1 batched and with width 1 and 2 instead (K iterations)")
+    args = parser.parse_args()
+    if args.working_sets:
+        working_sets()
+    elif args.widths:
+        widths(args.widths)
+    else:
+        main()

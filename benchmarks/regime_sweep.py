@@ -2,7 +2,7 @@
 letters), the regime's signs and every finding's verdict per run.
 
 Run: ``python benchmarks/regime_sweep.py [--realizations R] [--iterations K] [--sweep-eta0 E ...]
-[--sweep-noise S ...] [--c-grid C ...] [--max-active M] [--batch-size B] [--letters]``
+[--sweep-noise S ...] [--c-grid C ...] [--max-active M] [--width B] [--letters]``
 
 The paper gives neither the first step size η0 nor the noise level. Its figures imply a
 regime: convergence over tens of iterations (it shows 10 and 50), differences between the
@@ -21,7 +21,7 @@ the machine) and prints, per run:
 
 ``--sweep-noise`` (µm), ``--c-grid`` and ``--max-active`` (the active-set solver's slots;
 ``628``: all of them, which η0 = 1 needs: see docs/reproduction.md) make a smaller or a
-solvable sweep; ``--batch-size 1`` runs each study's members one at a time (cheaper where
+solvable sweep; ``--width 1`` runs each study's members one at a time (cheaper where
 the QPs have hundreds of active rows, as at η0 = 1). With ``--letters`` it then runs the chosen regime (``--eta0``, ``--noise``) on the other
 letters of the floor ablation: the 9 x 15 mm letter with sharp corners and at half size.
 Every row is one ``jaxilc reproduce`` run's numbers (``--eta0 --noise-std --scale
@@ -96,7 +96,7 @@ def main():
     parser.add_argument("--c-grid", type=float, nargs="+", default=list(stage.FULL.c_grid),
                         help="the exponents of the c grid (COMPARE_C are always added)")
     parser.add_argument("--max-active", type=int, default=None, help="the active-set solver's slots in the sweep")
-    parser.add_argument("--batch-size", type=int, default=None, help="members of a study run at once in the sweep")
+    parser.add_argument("--width", type=int, default=None, help="members of a study run at once in the sweep")
     parser.add_argument("--noise", type=float, default=stage.FULL.noise_std * 1e6, help="the chosen noise, um")
     args = parser.parse_args()
     K = args.iterations
@@ -112,14 +112,14 @@ def main():
         for eta0 in args.sweep_eta0:
             for noise in args.sweep_noise:
                 r = judge(base._replace(eta0=eta0, noise_std=noise * 1e-6, max_active=args.max_active,
-                                         batch_size=args.batch_size))
+                                         width=args.width))
                 print(row(f"eta0 {eta0:g}, noise {noise:g} um", r, K), flush=True)
     if args.letters or args.only_letters:
         chosen = base._replace(eta0=args.eta0, noise_std=args.noise * 1e-6)
         for label, scale, rounding in (("9 x 15 mm, sharp corners", 1.0, 0.0),
                                        ("4.5 x 7.5 mm, sharp corners", 0.5, 0.0),
                                        ("9 x 15 mm, rounding 8", 1.0, 8.0)):
-            r = judge(chosen._replace(scale=scale, rounding=rounding, max_active=2 * 314, batch_size=args.batch_size))
+            r = judge(chosen._replace(scale=scale, rounding=rounding, max_active=2 * 314, width=args.width))
             print(row(f"{label} (eta0 {args.eta0:g}, {args.noise:g} um)", r, K), flush=True)
     print(f"total {time.perf_counter() - start:.0f} s")
 

@@ -62,7 +62,7 @@ def study(
     over=None,
     noise_std=NOISE_STD,
     seed: int = 0,
-    batch_size: int | None = None,
+    width: int | None = None,
 ) -> StudyResult:
     r""":func:`jaxilc.run` of ``policy`` on ``plant`` for ``realizations`` noise draws (from
     ``seed``) and, with ``over = (where, values)``, for every value of a policy parameter:
@@ -79,23 +79,25 @@ def study(
     The study is one jitted, doubly vmapped run: a new policy, problem or set of values of
     the same shapes and structure reuses its compilation.
 
-    ``batch_size`` (default: every member at once) runs the ``P·R`` members in chunks of
+    ``width`` (default: every member at once) runs the ``P·R`` members in chunks of
     that many, one chunk after another (a ``lax.scan`` over ``vmap``\ ped chunks; ``1``: one
-    member at a time, unbatched). A batch's loops run as long as its slowest member's: where
-    members' QPs need very different numbers of active-set iterations (hundreds of active
-    rows, e.g. LM at η0 = 1 on the case study) small chunks cost less in all. Where
-    ``batch_size`` does not divide ``P·R`` the last chunk is filled with copies of the last
-    member, whose work is discarded. The results are the same for any ``batch_size``.
+    member at a time, unbatched). A batch's solver loops run until its slowest member is
+    done, and under ``vmap`` the active-set solver's triangular solves run as substitution
+    (docs/engine.md): where the QPs have hundreds of active rows (LM at η0 = 1 on the case
+    study) ``width=1`` costs a fifth of the batched study. Where ``width`` does not divide
+    ``P·R`` the last chunk is filled with copies of the last member, whose work is
+    discarded. Results agree with the batched study's up to rounding (XLA rounds a program
+    differently for different batch widths, as in :func:`jaxilc.sweep`).
     """
     check_int(realizations, "realizations")
-    if batch_size is not None:
-        check_int(batch_size, "batch_size")
+    if width is not None:
+        check_int(width, "width")
     u0, noise_std, noisy = check_run(policy, plant, u0, iterations, noise_std)
     mask, values = None, None
     if over is not None:
         policy, mask, values = _sweep(policy, over)
     keys = jax.random.split(jax.random.key(seed), realizations)
-    result = _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, batch_size)
+    result = _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width)
     result = jax.tree_util.tree_map(np.asarray, result)
     return StudyResult(values, result, summarize(result.rms))
 
@@ -149,9 +151,9 @@ def mark_leaves(policy: Policy, where, several: bool, n: int, value=True, other=
 
 
 @eqx.filter_jit
-def _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, batch_size):
-    if batch_size is not None:
-        return _chunked(policy, mask, plant, u0, iterations, keys, noise_std, noisy, batch_size)
+def _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width):
+    if width is not None:
+        return _chunked(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width)
 
     def over_keys(policy):
         def one(key):
@@ -165,13 +167,13 @@ def _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, batc
     return eqx.filter_vmap(over_keys, in_axes=(axes,))(policy)
 
 
-def _chunked(policy, mask, plant, u0, iterations, keys, noise_std, noisy, batch_size):
-    """The study's ``P·R`` members in chunks of ``batch_size`` (see :func:`study`), with
+def _chunked(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width):
+    """The study's ``P·R`` members in chunks of ``width`` (see :func:`study`), with
     the leading axes ``(P, R)`` of the doubly vmapped study."""
     swept, rest = (None, policy) if mask is None else eqx.partition(policy, mask)
     P = 1 if mask is None else jax.tree.leaves(swept)[0].shape[0]
     R = keys.shape[0]
-    B = min(batch_size, P * R)
+    B = min(width, P * R)
     chunks = -(-P * R // B)
     member = jnp.minimum(jnp.arange(chunks * B), P * R - 1).reshape(chunks, B)  # padded with the last one
     members = (jax.tree.map(lambda x: x[member // R], swept), keys[member % R])

@@ -12,7 +12,7 @@ Determinism: realization ``r`` uses the key ``split(key(seed), realizations)[r]`
 configuration (common random numbers, the same as :func:`jaxilc.study`), and every member is
 computed in a call of exactly ``width`` members (the last call of a group is padded). XLA
 rounds a vmapped program differently for different widths, so the width is part of the
-sweep; the chunk size, the executor and the order in which chunks finish are not: they give
+sweep (width 1 runs each member unbatched, as ``study(width=1)``); the chunk size, the executor and the order in which chunks finish are not: they give
 the same bits. Bits also depend on the jaxlib version, the CPU and the number of cores XLA
 uses; each chunk records these, and :func:`load_sweep` warns when chunks differ in them.
 """
@@ -282,6 +282,12 @@ def _members_jit(policy, mask, plant, u0, u0_batched, noise_std, noise_batched, 
 
     policy_axes = None if mask is None else jax.tree.map(lambda m: 0 if m else None, mask)
     axes = (policy_axes, 0 if u0_batched else None, 0 if noise_batched else None, 0)
+    if keys.shape[0] == 1:  # width 1: unbatched, as study(width=1) (a vmap of one batches the solver's solves)
+        if mask is not None:
+            swept, rest = eqx.partition(policy, mask)
+            policy = eqx.combine(jax.tree.map(lambda x: x[0], swept), rest)
+        return jax.tree.map(lambda x: x[None], one(policy, u0[0] if u0_batched else u0,
+                                                   noise_std[0] if noise_batched else noise_std, keys[0]))
     return eqx.filter_vmap(one, in_axes=axes)(policy, u0, noise_std, keys)
 
 

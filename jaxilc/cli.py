@@ -41,9 +41,9 @@ def _add_reproduce(sub) -> None:
     p.add_argument("--max-active", type=int, default=None,
                    help="slots of the active-set QP solver (default max(128, n/4)); a run that warns of rejected "
                    "steps on a large or sharp letter needs more, up to the QP's 628 variables")
-    p.add_argument("--batch-size", type=int, default=None,
-                   help="members of a study run at once (default all); 1 runs them one by one, which costs less "
-                   "where the QPs have hundreds of active rows (--max-active 628, eta0 = 1)")
+    p.add_argument("--width", type=int, default=None,
+                   help="members (realizations x c) of each study run at once (default all); 1 runs them one by "
+                   "one, which costs less where the QPs have hundreds of active rows (--max-active 628, eta0 = 1)")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
 
 
@@ -58,7 +58,7 @@ def _reproduce(args, parser) -> None:
         iterations=base.iterations if args.iterations is None else args.iterations,
         truth=args.truth, noise_std=args.noise_std, eta0=args.eta0, c=args.c, seed=args.seed,
         scale=args.scale, rounding=args.rounding, max_active=args.max_active,
-        batch_size=args.batch_size, c_grid=tuple(args.c_grid) if args.c_grid else base.c_grid)
+        width=args.width, c_grid=tuple(args.c_grid) if args.c_grid else base.c_grid)
     try:
         rep.check_settings(settings)
         rep.check_out(Path(args.out), args.force)

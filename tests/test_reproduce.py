@@ -61,7 +61,7 @@ def test_existing_results_are_not_overwritten_without_force(quick_run, capsys):
         (["--truth", "nl3"], "invalid choice"),
         (["--noise-std=-1e-6"], "non-negative"),
         (["--max-active", "0"], "max_active must be a positive integer"),
-        (["--batch-size", "0"], "batch_size must be a positive integer"),
+        (["--width", "0"], "width must be a positive integer"),
     ],
 )
 def test_invalid_flags_are_refused_before_any_work(tmp_path, capsys, flags, message):

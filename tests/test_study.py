@@ -35,8 +35,8 @@ def test_study_equals_separate_runs_for_every_key_and_c(nonlinear_system):
     assert res.summary.std.shape == (2, 4)
 
 
-@pytest.mark.parametrize("batch_size", [1, 4])
-def test_a_study_in_chunks_equals_the_batched_study(nonlinear_system, batch_size):
+@pytest.mark.parametrize("width", [1, 4])
+def test_a_study_in_chunks_equals_the_batched_study(nonlinear_system, width):
     """P·R = 6 members one at a time, and in chunks of 4 (the last one padded), give the
     doubly vmapped study's results; so does a study without a sweep."""
     problem, plant, model = nonlinear_system
@@ -44,7 +44,7 @@ def test_a_study_in_chunks_equals_the_batched_study(nonlinear_system, batch_size
     common = {"iterations": 3, "realizations": 3, "noise_std": 2e-6, "seed": 2}
     for over in ((c_of, np.array([0.3, 0.8])), None):
         batched = jaxilc.study(policy, plant, problem.target, over=over, **common)
-        chunked = jaxilc.study(policy, plant, problem.target, over=over, batch_size=batch_size, **common)
+        chunked = jaxilc.study(policy, plant, problem.target, over=over, width=width, **common)
         assert chunked.result.u.shape == batched.result.u.shape
         for a, b in zip(jax.tree.leaves(chunked.result), jax.tree.leaves(batched.result)):
             np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-12)
@@ -103,8 +103,8 @@ def test_study_with_an_exact_model_and_no_noise_draws_equal_realizations(linear_
         ({"realizations": 0}, "realizations"),
         ({"iterations": 0}, "iterations"),
         ({"noise_std": -1.0}, "noise_std"),
-        ({"batch_size": 0}, "batch_size"),
-        ({"batch_size": 1.5}, "batch_size"),
+        ({"width": 0}, "width"),
+        ({"width": 1.5}, "width"),
         ({"over": c_of}, "over must be a pair"),
         ({"over": (lambda p: p.model, np.ones(2))}, "numeric leaves"),
         ({"over": (c_of, np.ones((2, 2)))}, r"need shape \(P"),

@@ -90,6 +90,16 @@ def test_bits_do_not_depend_on_chunk_size_or_order(reference, tmp_path):
         assert _bits(_sweep(tmp_path / str(i), **kw).result, reference.result), kw
 
 
+def test_width_one_runs_each_member_unbatched_to_the_same_results(reference, tmp_path):
+    res = _sweep(tmp_path / "w1", width=1, chunk_size=4)  # noise_std is batched, c a swept leaf
+    for key in ("rms", "step_norm", "eta"):
+        np.testing.assert_allclose(res.result[key], reference.result[key], rtol=1e-9, atol=1e-15)
+    np.testing.assert_array_equal(res.result["status"], reference.result["status"])
+    u0s = {"u0": {"a": NS["target"], "b": 0.9 * NS["target"]}}  # u0 batched
+    one, four = (_sweep(tmp_path / f"u{w}", width=w, grid=u0s, params={}) for w in (1, 4))
+    np.testing.assert_allclose(one.result["rms"], four.result["rms"], rtol=1e-9, atol=1e-15)
+
+
 def test_a_killed_sweep_resumes_to_the_same_bits_without_redoing_chunks(reference, tmp_path):
     script = tmp_path / "script.py"
     script.write_text(SCRIPT)

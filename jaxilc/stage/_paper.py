@@ -38,7 +38,7 @@ class Settings(NamedTuple):
     scale: float = TARGET_SCALE  #: the letter's size, relative to 9 x 15 mm (:func:`jaxilc.stage.letter_r`)
     rounding: float = TARGET_ROUNDING  #: the letter's corner rounding, samples
     max_active: int | None = None  #: slots of the active-set QP solver (None: its default, max(128, n/4)); raise it for letters whose QPs have more active rows
-    batch_size: int | None = None  #: members of a study run at once (None: all; see :func:`jaxilc.study`); small chunks pay where QPs have hundreds of active rows
+    width: int | None = None  #: members of each study run at once (:func:`jaxilc.study`'s ``width``; None: all); 1 pays where the QPs have hundreds of active rows
 
 
 FULL = Settings()
@@ -57,7 +57,7 @@ def check_settings(settings: Settings) -> Settings:
     if not settings.scale > 0:
         raise ValueError(f"scale must be positive, got {settings.scale}")
     check_nonnegative(as_array(settings.rounding, "rounding", ndim=0), "rounding")
-    for name in ("max_active", "batch_size"):
+    for name in ("max_active", "width"):
         if getattr(settings, name) is not None:
             check_int(getattr(settings, name), name)
     _check_truth(settings.truth)
@@ -194,7 +194,7 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
                                jacobian=jacobians[name], constant_jacobian=name == "LM", solver=solver)
         res = jaxilc.study(policy, truth, inits[kind], iterations=K, realizations=R, noise_std=settings.noise_std,
                            seed=settings.seed, over=(lambda p: p.step_size.c, np.asarray(cs)),
-                           batch_size=settings.batch_size)
+                           width=settings.width)
         runs[group, name, kind] = _row(res, cs.index(settings.c))
         if (name, kind) == ("LM", "time_optimal"):
             runs["c_grid", name, kind] = res
