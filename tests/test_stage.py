@@ -67,6 +67,33 @@ def test_simulator_removes_friction_in_steady_motion_but_not_at_reversals(plant)
     assert err[1400:1580].max() < 10e-6
 
 
+def test_a_tool_carriage_on_the_compliance_lags_by_its_friction_over_the_stiffness():
+    # a tool mass m_t beyond the mode's compliance k = m_t w^2, on guides of its own: in
+    # steady motion the drive's integrator takes the spring's load and the spring holds the
+    # tool's friction, so the tool lags the drive by phi(v) / k, the other way after the
+    # reversal (lost motion 2 phi(v) / k). The drive itself lags a ramp by its sample delay
+    # alone once the force constant's drop, cogging and the amplifier's rounded limit are
+    # out of the way: the same run without the tool's friction gives that lag.
+    p = stage.StageParams(tool_mass=(1.5, 1.0), tool_coulomb=(6.0, 0.0), tool_stiction=(7.5, 0.0),
+                          mode_frequency=(2 * np.pi * 20.0, 2 * np.pi * 140.0), mode_damping=(0.1, 0.04),
+                          bow=(0.0, 0.0), force_constant_drop=(0.0, 0.0), cogging=(0.0, 0.0), force_max=(1e4, 1e4))
+    v = 0.02
+    t = np.arange(800) * stage.DT
+    ramp = (np.minimum(t, 1.6 - t) - 0.4) * v  # 20 mm/s from -8 to +8 mm in 0.8 s, then back
+    u = jnp.asarray(np.stack([ramp, np.zeros_like(ramp)], 1))
+
+    def error(params):
+        return np.asarray(jax.jit(stage.simulator(params))(u) - u)[:, 0]
+
+    drive = error(p._replace(tool_coulomb=(0.0, 0.0), tool_stiction=(0.0, 0.0)))
+    tool = error(p) - drive
+    friction = (6.0 + 1.5 * np.exp(-((v / p.stribeck_velocity[0]) ** 2))) * np.tanh(v / p.smooth_velocity[0])
+    lag = friction / (p.tool_mass[0] * p.mode_frequency[0] ** 2)  # 0.25 mm
+    np.testing.assert_allclose(tool[280:318], -lag, rtol=5e-3)  # the integrator still settling: 0.3 %
+    np.testing.assert_allclose(tool[740:798], lag, rtol=5e-3)
+    assert np.abs(drive[280:318]).max() < 0.3 * lag  # the sample delay: v dt = 50 um
+
+
 def test_simulator_at_rest_shows_exactly_the_guideway_bow(plant):
     # held still (where cogging pulls), the integrator brings the carriages to the
     # reference, slowly against the friction (about 0.5 s per decade); the tool tip is then
@@ -111,6 +138,8 @@ def test_simulator_jacobian_is_finite_and_matches_finite_differences():
         ({"kv": (1e6, 1e6)}, "unstable"),
         ({"coulomb": (-0.1, 0.0)}, "params.coulomb"),
         ({"stiction": (1.0, 1.0)}, "stiction"),
+        ({"tool_coulomb": (1.0, 0.0), "tool_stiction": (1.0, 0.0)}, "tool_mass"),
+        ({"tool_mass": (1.0, 1.0), "tool_coulomb": (2.0, 0.0), "tool_stiction": (1.0, 0.0)}, "tool_stiction"),
         ({"substeps": 0}, "substeps"),
         ({"mode_frequency": (1e6, 1e6)}, "mode_frequency"),
         ({"kp": (1.0, 2.0, 3.0)}, "params.kp"),

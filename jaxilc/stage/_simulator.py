@@ -13,13 +13,18 @@ tip:
     c = K_v (v_{ref} - v) + K_i\, \iota, \qquad
     F = k(q)\, \frac{c}{(1 + (c / F_{max})^4)^{1/4}}, \quad k(q) = 1 - \gamma (q / q_{half})^2 \\
     \dot\iota &= (v_{ref} - v) + \frac{F / k(q) - c}{K_i\, T_{aw}} \\
-    m\,\ddot q &= F - b\,v - \big(F_c + (F_s - F_c)e^{-(v/v_{st})^2}\big)\tanh(v / v_\epsilon)
-        - F_{cog}\sin(2\pi q / \lambda_{cog}) + \kappa\, m\, \ddot q_{other} \\
-    \ddot\delta &= -\omega_s^2 \delta - 2\zeta_s\omega_s\dot\delta - \ddot q \\
+    m\,\ddot q &= F - b\,v - \phi_{F_c, F_s}(v)
+        - F_{cog}\sin(2\pi q / \lambda_{cog}) + m_t (\omega_s^2 \delta + 2\zeta_s\omega_s\dot\delta)
+        + \kappa\, m\, \ddot q_{other} \\
+    \ddot\delta &= -\omega_s^2 \delta - 2\zeta_s\omega_s\dot\delta - \ddot q
+        - \phi_{F_{c,t}, F_{s,t}}(v + \dot\delta) / m_t, \qquad
+    \phi_{F_c, F_s}(v) = \big(F_c + (F_s - F_c)e^{-(v/v_{st})^2}\big)\tanh(v / v_\epsilon) \\
     y_x &= q_x + \delta_x + \tfrac12 \beta_y q_y^2 + \alpha_x\, q_y\, \ddot q_x, \qquad
     y_y = q_y + \delta_y + \tfrac12 \beta_x q_x^2 + \alpha_y\, q_x\, \ddot q_y
 
-(:math:`\dot u` the backward difference of the reference), integrated with ``substeps``
+(:math:`\dot u` the backward difference of the reference; :math:`m_t` the tool mass beyond
+the mode's compliance, 0 as shipped: the mode is then a one-way deflection of the tip, with
+no reaction on the drive and no friction of its own), integrated with ``substeps``
 semi-implicit Euler steps inside each sample, the reference held constant over a sample.
 The output is the tool tip at the end of each sample; the stage starts at rest at ``u[0]``.
 
@@ -70,12 +75,16 @@ class StageParams(NamedTuple):
     coupling: tuple = (0.01, 0.02)  #: cross-axis acceleration coupling (x<-y, y<-x)
     bow: tuple = (0.2, 0.15)  #: guideway curvature, 1/m: the x guide bends the tip in y, the y guide in x
     abbe: tuple = (2e-4, 1.5e-4)  #: yaw (Abbe) error per position of the other axis and acceleration, s^2
+    tool_mass: tuple = (0.0, 0.0)  #: mass carried beyond the structural mode's compliance, kg (0: the mode is a one-way tip deflection, no reaction)
+    tool_coulomb: tuple = (0.0, 0.0)  #: Coulomb friction of that mass's own guides, N (needs tool_mass > 0)
+    tool_stiction: tuple = (0.0, 0.0)  #: its static (Stribeck peak) friction, N
     substeps: int = 10  #: integration steps per sample
 
 
 _POSITIVE = ("mass", "kp", "kv", "ki", "force_max", "stribeck_velocity", "smooth_velocity",
              "cogging_pitch", "mode_frequency", "mode_damping")
-_NONNEGATIVE = ("force_constant_drop", "viscous", "coulomb", "stiction", "cogging")  # bow and abbe may take either sign
+_NONNEGATIVE = ("force_constant_drop", "viscous", "coulomb", "stiction", "cogging", "tool_mass", "tool_coulomb",
+                "tool_stiction")  # bow and abbe may take either sign
 
 
 def _checked(params: StageParams | None) -> StageParams:
@@ -93,8 +102,11 @@ def _checked(params: StageParams | None) -> StageParams:
         if name in _NONNEGATIVE and np.any(arr < 0):
             raise ValueError(f"params.{name} must be non-negative, got {arr}")
         values[name] = arr
-    if np.any(values["stiction"] < values["coulomb"]):
-        raise ValueError("params.stiction must be at least params.coulomb")
+    for prefix in ("", "tool_"):
+        if np.any(values[prefix + "stiction"] < values[prefix + "coulomb"]):
+            raise ValueError(f"params.{prefix}stiction must be at least params.{prefix}coulomb")
+    if np.any((values["tool_stiction"] > 0) & (values["tool_mass"] == 0)):
+        raise ValueError("params.tool_coulomb/tool_stiction need a positive params.tool_mass on that axis")
     if np.any(np.abs(values["coupling"]) >= 0.5):
         raise ValueError(f"params.coupling must be below 0.5 in magnitude, got {values['coupling']}")
     h = DT / params.substeps
@@ -105,6 +117,11 @@ def _checked(params: StageParams | None) -> StageParams:
     params = StageParams(**{k: jnp.asarray(v) for k, v in values.items()}, substeps=params.substeps)
     _check_stable(params)
     return params
+
+
+def _friction(p: StageParams, coulomb, stiction, v):
+    """Coulomb friction with a Stribeck peak, its sign smoothed over ``p.smooth_velocity``."""
+    return (coulomb + (stiction - coulomb) * jnp.exp(-((v / p.stribeck_velocity) ** 2))) * jnp.tanh(v / p.smooth_velocity)
 
 
 def _substep(params: StageParams, state, u, u_dot):
@@ -119,14 +136,13 @@ def _substep(params: StageParams, state, u, u_dot):
     gain = 1.0 - p.force_constant_drop * (q / STROKE_HALF) ** 2
     limited = p.force_max * x / (1.0 + x**4) ** 0.25  # the amplifier's current limit, rounded
     force = gain * limited
-    friction = (p.coulomb + (p.stiction - p.coulomb) * jnp.exp(-((v / p.stribeck_velocity) ** 2))) * jnp.tanh(
-        v / p.smooth_velocity
-    )
     cog = p.cogging * jnp.sin(2 * jnp.pi * q / p.cogging_pitch)
-    acc_own = (force - p.viscous * v - friction - cog) / moving
+    mode = p.mode_frequency**2 * d + 2 * p.mode_damping * p.mode_frequency * d_dot  # restoring, per unit tool mass
+    acc_own = (force - p.viscous * v - _friction(p, p.coulomb, p.stiction, v) - cog + p.tool_mass * mode) / moving
     acc = acc_own + p.coupling * acc_own[::-1]
     v_next = v + h * acc
-    d_acc = -(p.mode_frequency**2) * d - 2 * p.mode_damping * p.mode_frequency * d_dot - acc
+    tool_friction = _friction(p, p.tool_coulomb, p.tool_stiction, v + d_dot) / jnp.where(p.tool_mass > 0, p.tool_mass, 1.0)
+    d_acc = -mode - acc - tool_friction
     d_dot_next = d_dot + h * d_acc
     integ_dot = err + (limited - command) / (p.ki * ANTI_WINDUP)  # back-calculation while limited
     return (q + h * v_next, v_next, integ + h * integ_dot, d + h * d_dot_next, d_dot_next, acc)
