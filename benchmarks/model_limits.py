@@ -1,6 +1,6 @@
 """What limits NL1/NL2's σ: the simulator's terms, the data's size, the network's width.
 
-Run: ``python benchmarks/model_limits.py [--set NAME=X,Y ...] [--train-count C]
+Run: ``python benchmarks/model_limits.py [--set NAME=X,Y ...] [--hammerstein A] [--train-count C]
 [--epochs E] [--window W] [--hidden H ...] [--learning-rate LR] [--memory]``
 
 Generates the identification data (:func:`jaxilc.stage.make_dataset`'s families, the
@@ -15,7 +15,11 @@ training loss and best validation rms. ``--memory`` prints, per family, the shar
 simulator's linearised input-output map (``dy/du - I`` along test trajectories) at lags a
 window of 40, 80 or 200 samples cannot see. Also prints the linearised closed loop's slowest
 time constant at rest and in motion (friction off): the memory a window must cover.
-Nothing here changes the shipped models.
+``--hammerstein A`` replaces the simulator by a plant built for the window MLP:
+``y = u + h * (A tanh(u̇ / 5 mm/s))`` per axis, the friction's sign of the *reference's*
+velocity through a fixed linear filter ``h`` (unit DC gain, 8 Hz, ζ 0.7, 80 lags): friction
+that does not act on a velocity the error itself moves. Nothing here changes the shipped
+models.
 """
 
 from __future__ import annotations
@@ -34,6 +38,20 @@ from jaxilc.models import WindowedMLP, as_plant, fit, fit_lifted_linear
 from jaxilc.models._windowed import history_windows
 from jaxilc.stage import _data, _models
 from jaxilc.stage._simulator import DT, _checked, _substep
+
+
+def hammerstein(amplitude: float, v_eps: float = 5e-3, hz: float = 8.0, zeta: float = 0.7, lags: int = 80):
+    """``u -> u + h * (amplitude · tanh(u̇ / v_eps))`` per axis (see the module's note)."""
+    t = np.arange(lags) * DT
+    w = 2 * np.pi * hz
+    h = np.exp(-zeta * w * t) * np.sin(w * np.sqrt(1 - zeta**2) * t)
+    h = jnp.asarray(h / h.sum())
+
+    def plant(u):
+        g = amplitude * jnp.tanh(jnp.diff(u, axis=0, prepend=u[:1]) / DT / v_eps)
+        return u + jax.vmap(lambda col: jnp.convolve(col, h)[: u.shape[0]], in_axes=1, out_axes=1)(g)
+
+    return plant
 
 
 def slowest_time_constant(params) -> float:
@@ -117,9 +135,13 @@ def main():
     parser.add_argument("--window", type=int, default=80)
     parser.add_argument("--hidden", type=int, nargs="+", default=list(_models.DEFAULT_TRAINING.hidden))
     parser.add_argument("--learning-rate", type=float, default=3e-3, help="start of the cosine decay")
+    parser.add_argument("--hammerstein", type=float, default=None, metavar="A",
+                        help="train on the plant u + h * (A tanh(du/dt / 5 mm/s)) instead of the simulator, A in m")
     parser.add_argument("--memory", action="store_true",
                         help="also print the share of the linearised map's energy at lags >= 40, 80, 200 samples")
     args = parser.parse_args()
+    if args.hammerstein is not None and (args.memory or args.set):
+        parser.error("--hammerstein replaces the simulator: --set and --memory do not apply")
     changes = {}
     for item in args.set:
         name, _, values = item.partition("=")
@@ -129,9 +151,12 @@ def main():
     print(f"changes {changes or 'none'}; slowest time constant at rest {slowest_time_constant(params) * 1e3:.0f} ms, "
           f"in motion (friction off) {slowest_time_constant(moving) * 1e3:.0f} ms")
     t0 = time.perf_counter()
-    train = _data.split("train", 0, args.train_count, params=params)
-    validation = _data.split("validation", 0, 20, params=params)
-    tests = {f: _data.split("test", 0, 20, families=(f,), noise_std=0.0, params=params) for f in _data.FAMILIES}
+    source = {"params": params} if args.hammerstein is None else {"plant": hammerstein(args.hammerstein)}
+    if args.hammerstein is not None:
+        print(f"the plant: u + h * ({args.hammerstein * 1e6:g} um tanh(du/dt / 5 mm/s)), not the simulator")
+    train = _data.split("train", 0, args.train_count, **source)
+    validation = _data.split("validation", 0, 20, **source)
+    tests = {f: _data.split("test", 0, 20, families=(f,), noise_std=0.0, **source) for f in _data.FAMILIES}
 
     def sigma(fn):
         fn = jax.jit(jax.vmap(fn))

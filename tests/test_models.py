@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxilc import stage
 from jaxilc.models import LiftedLinear, fit_lifted_linear
 from jaxilc.stage._data import (
     FAMILIES,
@@ -77,6 +78,11 @@ def test_training_data_leave_the_held_out_families_out():
     np.testing.assert_array_equal(data.u, expected)
     with pytest.raises(ValueError, match="family must be one of"):
         family_references("spiral", 0, 1)
+    doubled = make_dataset(4, 2, 40, noise_std=0.0, plant=lambda u: 2 * u)  # any plant in place of the simulator
+    np.testing.assert_array_equal(doubled.u, expected)
+    np.testing.assert_array_equal(doubled.y, 2 * expected)
+    with pytest.raises(ValueError, match="params .* or plant, not both"):
+        make_dataset(4, 2, 40, plant=lambda u: u, params=stage.StageParams())
 
 
 def test_splits_are_disjoint_and_reproducible():

@@ -159,13 +159,16 @@ def family_references(family: str, seed: int, count: int, n: int = 314, *, a_max
 
 
 def make_dataset(seed: int, count: int, n: int = 314, *, families=None, noise_std: float = 1e-6,
-                 params=None) -> Dataset:
+                 params=None, plant=None) -> Dataset:
     """``count`` references per family in ``families`` (default: those not :data:`HELD_OUT`),
-    the simulator's outputs plus white measurement noise of ``noise_std`` metres, all from
-    ``seed``; trajectories of the families one after another."""
+    the simulator's outputs (with ``params``; or those of ``plant``, any ``u (n, 2) -> y``)
+    plus white measurement noise of ``noise_std`` metres, all from ``seed``; trajectories of
+    the families one after another."""
+    if plant is not None and params is not None:
+        raise ValueError("make_dataset takes params (for the simulator) or plant, not both")
     families = tuple(f for f in FAMILIES if f not in HELD_OUT) if families is None else tuple(families)
     u = jnp.concatenate([family_references(f, seed, count, n) for f in families])
-    y = jax.jit(jax.vmap(simulator(params)))(u)
+    y = jax.jit(jax.vmap(simulator(params) if plant is None else plant))(u)
     y = y + noise_std * jax.random.normal(jax.random.key(seed), y.shape)
     return Dataset(u, y)
 
