@@ -35,8 +35,7 @@ def test_study_equals_separate_runs_for_every_key_and_c(nonlinear_system):
     assert res.summary.std.shape == (2, 4)
 
 
-@pytest.mark.parametrize("width", [1, 4])
-def test_a_study_in_chunks_equals_the_batched_study(nonlinear_system, width):
+def test_a_study_in_chunks_equals_the_batched_study(nonlinear_system):
     """P·R = 6 members one at a time, and in chunks of 4 (the last one padded), give the
     doubly vmapped study's results; so does a study without a sweep."""
     problem, plant, model = nonlinear_system
@@ -44,11 +43,12 @@ def test_a_study_in_chunks_equals_the_batched_study(nonlinear_system, width):
     common = {"iterations": 3, "realizations": 3, "noise_std": 2e-6, "seed": 2}
     for over in ((c_of, np.array([0.3, 0.8])), None):
         batched = jaxilc.study(policy, plant, problem.target, over=over, **common)
-        chunked = jaxilc.study(policy, plant, problem.target, over=over, width=width, **common)
-        assert chunked.result.u.shape == batched.result.u.shape
-        for a, b in zip(jax.tree.leaves(chunked.result), jax.tree.leaves(batched.result)):
-            np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-12)
-        np.testing.assert_allclose(chunked.summary.median, batched.summary.median, rtol=1e-7)
+        for width in (1, 4):
+            chunked = jaxilc.study(policy, plant, problem.target, over=over, width=width, **common)
+            assert chunked.result.u.shape == batched.result.u.shape
+            for a, b in zip(jax.tree.leaves(chunked.result), jax.tree.leaves(batched.result)):
+                np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-12)
+            np.testing.assert_allclose(chunked.summary.median, batched.summary.median, rtol=1e-7)
 
 
 def test_a_sweep_over_several_leaves_and_a_problem_weight_equals_separate_runs(linear_system):
