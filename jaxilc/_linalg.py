@@ -80,16 +80,26 @@ def cholesky(A: jax.Array) -> jax.Array:
     return jnp.linalg.cholesky(A)
 
 
-@one_at_a_time
-def cho_solve(L: jax.Array, b: jax.Array) -> jax.Array:
-    """:math:`x = (L L^\\top)^{-1} b` for a lower factor ``L``."""
-    return jax.scipy.linalg.cho_solve((L, True), b)
-
+# The triangular solves run on L^T, upper: LAPACK reads a column-major matrix, so a
+# row-major L passes as L^T with no copy, where L itself costs a transposed copy a call
+# (3 MB for the 628 slots of the case study's active set, every iteration).
 
 @one_at_a_time
 def solve_lower(L: jax.Array, b: jax.Array) -> jax.Array:
     """:math:`x = L^{-1} b` for a lower triangular ``L``."""
-    return jax.scipy.linalg.solve_triangular(L, b, lower=True)
+    return jax.scipy.linalg.solve_triangular(L.T, b, lower=False, trans=1)
+
+
+@one_at_a_time
+def solve_lower_t(L: jax.Array, b: jax.Array) -> jax.Array:
+    """:math:`x = L^{-\\top} b` for a lower triangular ``L``."""
+    return jax.scipy.linalg.solve_triangular(L.T, b, lower=False)
+
+
+@one_at_a_time
+def cho_solve(L: jax.Array, b: jax.Array) -> jax.Array:
+    """:math:`x = (L L^\\top)^{-1} b` for a lower factor ``L``."""
+    return solve_lower_t(L, solve_lower(L, b))
 
 
 @one_at_a_time

@@ -355,3 +355,43 @@ def test_a_chain_of_qps_from_the_last_working_set(gram):
     np.testing.assert_allclose(ws.L, _factor(S, used), rtol=0, atol=1e-10 * float(jnp.abs(S).max()))
     np.testing.assert_allclose(ws.s_diag, jnp.where(used, jnp.diagonal(S), 0.0), rtol=1e-10, atol=0)
     assert (ws.Y is None) == gram
+
+
+@pytest.mark.parametrize("gram", [True, False])
+def test_a_hot_start_whose_rows_mostly_leave(gram):
+    """A start of which about half the rows have negative multipliers in the new QP (its
+    linear term turned by 0.8 rad towards another: the input swings across the limits),
+    where they leave at once and the rest, refactored, start the solve (fewer iterations
+    than a cold start): the answer matches Clarabel and
+    the KKT conditions, the final factor equals a fresh factorisation of its S, and a
+    vmapped batch (one member from the same QP, one from the new one) equals the members
+    solved one at a time."""
+    from jaxilc._solver import empty_working_set, slots, solve_qp_from
+    from jaxilc._solver._active_set import _factor, _Rows
+
+    base = random_qp(7, n=24, m=60, n_eq=0, scale=30.0)
+    kept = setup(base, gram=gram)
+    solve = jax.jit(lambda qp, ws: solve_qp_from(qp, AS, kept=kept, start=ws))
+    _, _, _, ws = solve(base, empty_working_set(slots(24, 60 + 24, None)))
+    start = {(int(r), int(s)) for r, s in zip(ws.idx, ws.side) if r >= 0}
+    flipped = base._replace(q=np.cos(0.8) * base.q + np.sin(0.8) * random_qp(8, n=24, m=60, scale=30.0).q)
+    sol, status, iters, ws_new = solve(flipped, ws)
+    _, _, cold, _ = solve(flipped, empty_working_set(slots(24, 60 + 24, None)))
+    assert int(status) == 0 and int(iters) < int(cold)  # the survivors were a start
+    final = {(int(r), int(s)) for r, s in zip(ws_new.idx, ws_new.side) if r >= 0}
+    assert len(start) >= 8 and 0 < len(start & final) <= 0.6 * len(start)  # some stay, many leave
+    ref, _, _ = jaxilc.solve_qp(flipped, CLARABEL)
+    np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
+    stat, prim, wrong_sign, comp = kkt_residuals(flipped, sol)
+    assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-9
+    used = ws_new.idx >= 0
+    NA = _Rows(base.A, base.C, kept.dense, None).normals(ws_new.idx, ws_new.side, kept.norms)
+    S = NA @ jnp.linalg.solve(base.P, NA.T)
+    np.testing.assert_allclose(ws_new.L, _factor(S, used), rtol=0, atol=1e-10 * float(jnp.abs(S).max()))
+
+    pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), base, flipped)
+    batch = jax.jit(jax.vmap(lambda qp: solve_qp_from(qp, AS, kept=kept, start=ws)))(pair)
+    for i, qp in enumerate((base, flipped)):
+        one = solve(qp, ws)
+        np.testing.assert_allclose(batch[0].x[i], one[0].x, rtol=1e-9, atol=1e-12 * float(jnp.abs(one[0].x).max()))
+        assert int(batch[1][i]) == int(one[1]) == 0

@@ -35,7 +35,8 @@ What makes it cheap for ILC:
   products cost :math:`O(n)`, not :math:`O(n\cdot m)`.
 - Hot start: the previous QP's :class:`WorkingSet` (same ``P`` and rows: the factor is
   reused as is) or else its multipliers give the first active set; rows whose multiplier
-  is negative in the new QP are dropped, one at a time, until the start is dual feasible.
+  is negative in the new QP are dropped, all at once (the survivors' factor computed
+  afresh), until the start is dual feasible.
 - The active set lives in ``max_active`` slots (default ``max(128, n/4)``, never more
   than ``n``): a QP whose active set outgrows them stops with an error status, never
   with a wrong answer. (Slots that grow in stages, nested loops of 64, 256, … slots,
@@ -333,8 +334,8 @@ def _forward_back(L, used, col):
     leading ones; ``L`` is the identity on the others). One problem: LAPACK's triangular
     solves. A batch: substitution over the rows up to the most used slots of any member,
     every member at once (one LAPACK call a member cost 40x more for 448 members)."""
-    w = jnp.where(used, jax.scipy.linalg.solve_triangular(L, jnp.where(used, col, 0.0), lower=True), 0.0)
-    r = jnp.where(used, jax.scipy.linalg.solve_triangular(L, w, lower=True, trans=1), 0.0)
+    w = jnp.where(used, _linalg.solve_lower(L, jnp.where(used, col, 0.0)), 0.0)
+    r = jnp.where(used, _linalg.solve_lower_t(L, w), 0.0)
     return w, r
 
 
@@ -398,6 +399,32 @@ def _drop_where(pred, L, j, vectors):
         return (L, *moved)
 
     L, *moved = _linalg.where_needed(drop)(pred, (L, *(a for a, _ in vectors)), j)
+    return L, moved
+
+
+def _keep_slots(L, keep, vectors):
+    r"""Only the slots where ``keep`` holds stay, moved to the front in their order; the
+    factor of their :math:`S` (a principal submatrix of :math:`LL^\top`) is computed afresh:
+    :math:`O(k^3)` once, where many rows leave at once (a hot start from a QP whose inputs
+    swung across the limits drops hundreds) instead of a rank-one update per leaving row.
+    ``vectors``: ``(array, value for a freed slot)`` pairs, their rows moved alike."""
+    order = jnp.argsort(~keep, stable=True)
+    kept = keep[order]
+    S = (L @ L.T)[order][:, order]
+    moved = [jnp.where(kept.reshape(-1, *(1,) * (a.ndim - 1)), a[order], fill) for a, fill in vectors]
+    return _factor(S, kept), moved
+
+
+def _keep_where(pred, L, keep, vectors):
+    """:func:`_keep_slots` where ``pred`` holds (else everything unchanged), computed only
+    then (see :func:`_linalg.where_needed`)."""
+    fills = tuple(fill for _, fill in vectors)
+
+    def keep_only(working, keep):
+        L, moved = _keep_slots(working[0], keep, list(zip(working[1:], fills)))
+        return (L, *moved)
+
+    L, *moved = _linalg.where_needed(keep_only)(pred, (L, *(a for a, _ in vectors)), keep)
     return L, moved
 
 
@@ -537,16 +564,14 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
     bad = used & ~jnp.isfinite(bound)  # a row whose bound went away leaves first
     rhs = normals_times(x0, idx, side) - jnp.where(used & ~bad, bound, 0.0)
 
-    def prune(c):  # drop the most negative multiplier, one at a time
+    def prune(c):  # every row with a negative multiplier leaves, then the rest are solved again
         idx, side, s_diag, L, rhs, bad, Y, _, _ = c
         used = idx >= 0
         mu = _schur_solve(L, used, rhs)
-        score = jnp.where(bad, -jnp.inf, jnp.where(used, mu, jnp.inf))
-        j = jnp.argmin(score)
-        drop = used[j] & (score[j] < 0)
-        rest = [(idx, -1), (side, 1.0), (rhs, 0.0), (bad, False), (s_diag, 0.0)] + ([] if Y is None else [(Y, 0.0)])
-        L, moved = _drop_where(drop, L, j, rest)
-        return (*moved[:2], moved[4], L, *moved[2:4], None if Y is None else moved[5], mu, drop)
+        leave = used & (bad | (mu < 0))
+        vectors = [(idx, -1), (side, 1.0), (s_diag, 0.0), (rhs, 0.0)] + ([] if Y is None else [(Y, 0.0)])
+        L, (idx, side, s_diag, rhs, *Y) = _keep_where(jnp.any(leave), L, used & ~leave, vectors)
+        return idx, side, s_diag, L, rhs, jnp.zeros_like(bad), Y[0] if Y else None, mu, jnp.any(leave)
 
     idx, side, s_diag, L, _, _, Y, mu, _ = jax.lax.while_loop(
         lambda c: c[-1], prune, (idx, side, s_diag, L, rhs, bad, Y, jnp.zeros(k0, dtype), True))
@@ -621,12 +646,13 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         # or drop the blocking row (the slots after it move down one)
         do_add = add & ~stop
         do_drop = ~add & ~stop
-        added = (st.L.at[free].set(w.at[free].set(jnp.sqrt(jnp.maximum(theta, 0.0)))),  # bordering
-                 st.s_diag.at[free].set(d_p), st.idx.at[free].set(pend),
-                 st.side.at[free].set(pend_side), mu.at[free].set(mu_p), col_p,
-                 None if st.Y is None else st.Y.at[free].set(y_p))
-        kept_set = (st.L, st.s_diag, st.idx, st.side, mu, col_p, st.Y)
-        L, s_diag, idx, side, mu, col_p, Y = jax.tree.map(lambda a, b: jnp.where(do_add, a, b), added, kept_set)
+        def into_free(a, value):  # the free slot's entry (a row of L or Y) only: no copy of a
+            return a.at[free].set(jnp.where(do_add, value, a[free]))
+
+        L = into_free(st.L, w.at[free].set(jnp.sqrt(jnp.maximum(theta, 0.0))))  # bordering
+        s_diag, idx, side = into_free(st.s_diag, d_p), into_free(st.idx, pend), into_free(st.side, pend_side)
+        mu = into_free(mu, mu_p)
+        Y = None if st.Y is None else into_free(st.Y, y_p)
         rest = [(idx, -1), (side, 1.0), (mu, 0.0), (col_p, 0.0), (s_diag, 0.0)] + ([] if Y is None else [(Y, 0.0)])
         L, moved = _drop_where(do_drop, L, j, rest)
         idx, side, mu, col_p, s_diag = moved[:5]
