@@ -389,19 +389,6 @@ def _drop_slot(L, j, vectors):
     return _rank_one_update(Ls, v), moved
 
 
-def _drop_where(pred, L, j, vectors):
-    """:func:`_drop_slot` where ``pred`` holds (else everything unchanged), computed only
-    then: under ``vmap``, when some member drops a row (see :func:`_linalg.where_needed`)."""
-    fills = tuple(fill for _, fill in vectors)
-
-    def drop(working, j):
-        L, moved = _drop_slot(working[0], j, list(zip(working[1:], fills)))
-        return (L, *moved)
-
-    L, *moved = _linalg.where_needed(drop)(pred, (L, *(a for a, _ in vectors)), j)
-    return L, moved
-
-
 def _keep_slots(L, keep, vectors):
     r"""Only the slots where ``keep`` holds stay, moved to the front in their order; the
     factor of their :math:`S` (a principal submatrix of :math:`LL^\top`) is computed afresh:
@@ -415,17 +402,18 @@ def _keep_slots(L, keep, vectors):
     return _factor(S, kept), moved
 
 
-def _keep_where(pred, L, keep, vectors):
-    """:func:`_keep_slots` where ``pred`` holds (else everything unchanged), computed only
-    then (see :func:`_linalg.where_needed`)."""
+def _moved_where(move, pred, L, arg, vectors):
+    """``move(L, arg, vectors)`` (:func:`_drop_slot` or :func:`_keep_slots`) where ``pred``
+    holds (else everything unchanged), computed only then: under ``vmap``, when some member
+    needs it (see :func:`_linalg.where_needed`)."""
     fills = tuple(fill for _, fill in vectors)
 
-    def keep_only(working, keep):
-        L, moved = _keep_slots(working[0], keep, list(zip(working[1:], fills)))
-        return (L, *moved)
+    def moved(working, arg):
+        L, out = move(working[0], arg, list(zip(working[1:], fills)))
+        return (L, *out)
 
-    L, *moved = _linalg.where_needed(keep_only)(pred, (L, *(a for a, _ in vectors)), keep)
-    return L, moved
+    L, *out = _linalg.where_needed(moved)(pred, (L, *(a for a, _ in vectors)), arg)
+    return L, out
 
 
 def _schur_solve(L, used, rhs):
@@ -570,7 +558,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         mu = _schur_solve(L, used, rhs)
         leave = used & (bad | (mu < 0))
         vectors = [(idx, -1), (side, 1.0), (s_diag, 0.0), (rhs, 0.0)] + ([] if Y is None else [(Y, 0.0)])
-        L, (idx, side, s_diag, rhs, *Y) = _keep_where(jnp.any(leave), L, used & ~leave, vectors)
+        L, (idx, side, s_diag, rhs, *Y) = _moved_where(_keep_slots, jnp.any(leave), L, used & ~leave, vectors)
         return idx, side, s_diag, L, rhs, jnp.zeros_like(bad), Y[0] if Y else None, mu, jnp.any(leave)
 
     idx, side, s_diag, L, _, _, Y, mu, _ = jax.lax.while_loop(
@@ -654,7 +642,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         mu = into_free(mu, mu_p)
         Y = None if st.Y is None else into_free(st.Y, y_p)
         rest = [(idx, -1), (side, 1.0), (mu, 0.0), (col_p, 0.0), (s_diag, 0.0)] + ([] if Y is None else [(Y, 0.0)])
-        L, moved = _drop_where(do_drop, L, j, rest)
+        L, moved = _moved_where(_drop_slot, do_drop, L, j, rest)
         idx, side, mu, col_p, s_diag = moved[:5]
         Y = None if Y is None else moved[5]
         gone = jnp.where(do_drop, st.idx[j], m_total)
