@@ -94,6 +94,26 @@ def test_a_tool_carriage_on_the_compliance_lags_by_its_friction_over_the_stiffne
     assert np.abs(drive[280:318]).max() < 0.3 * lag  # the sample delay: v dt = 50 um
 
 
+def test_the_friction_feed_forward_takes_the_coulomb_friction_off_the_velocity_loop():
+    # without the velocity loop's integrator (K_i -> 0) the drive lags a ramp at speed v by
+    # the force its P loops must supply over their stiffness, (F_c tanh(v / v_eps) + b v) /
+    # (K_p K_v), plus the sample delay; a feed-forward of F_c tanh(u' / v_eps) takes the
+    # friction's share off, exactly in steady motion (u' = v), whatever the rest of the lag
+    p = stage.StageParams(ki=(1e-6, 1e-6), stiction=(13.5, 9.5), bow=(0.0, 0.0), abbe=(0.0, 0.0),
+                          force_constant_drop=(0.0, 0.0), cogging=(0.0, 0.0), force_max=(1e4, 1e4))
+    v = np.array([0.02, -0.015])
+    t = np.arange(400) * stage.DT
+    u = jnp.asarray((t[:, None] - 0.5) * v)
+
+    def error(params):
+        return np.asarray(jax.jit(stage.simulator(params))(u) - u)
+
+    plain, compensated = error(p), error(p._replace(friction_feedforward=p.coulomb))
+    share = np.asarray(p.coulomb) * np.tanh(v / np.asarray(p.smooth_velocity)) / (np.asarray(p.kp) * np.asarray(p.kv))
+    np.testing.assert_allclose(plain[300:] - compensated[300:], np.broadcast_to(-share, (100, 2)), rtol=1e-4)
+    assert np.abs(share).min() > 0.5e-3  # F_c / (K_p K_v): 0.77 and 0.78 mm
+
+
 def test_simulator_at_rest_shows_exactly_the_guideway_bow(plant):
     # held still (where cogging pulls), the integrator brings the carriages to the
     # reference, slowly against the friction (about 0.5 s per decade); the tool tip is then

@@ -10,7 +10,7 @@ tip:
 .. math::
 
     v_{ref} &= K_p (u - q) + \dot u, \qquad
-    c = K_v (v_{ref} - v) + K_i\, \iota, \qquad
+    c = K_v (v_{ref} - v) + K_i\, \iota + \hat F_c \tanh(\dot u / v_\epsilon), \qquad
     F = k(q)\, \frac{c}{(1 + (c / F_{max})^4)^{1/4}}, \quad k(q) = 1 - \gamma (q / q_{half})^2 \\
     \dot\iota &= (v_{ref} - v) + \frac{F / k(q) - c}{K_i\, T_{aw}} \\
     m\,\ddot q &= F - b\,v - \phi_{F_c, F_s}(v)
@@ -22,7 +22,8 @@ tip:
     y_x &= q_x + \delta_x + \tfrac12 \beta_y q_y^2 + \alpha_x\, q_y\, \ddot q_x, \qquad
     y_y = q_y + \delta_y + \tfrac12 \beta_x q_x^2 + \alpha_y\, q_x\, \ddot q_y
 
-(:math:`\dot u` the backward difference of the reference; :math:`m_t` the tool mass beyond
+(:math:`\dot u` the backward difference of the reference; :math:`\hat F_c` the controller's
+friction feed-forward, 0 as shipped; :math:`m_t` the tool mass beyond
 the mode's compliance, 0 as shipped: the mode is then a one-way deflection of the tip, with
 no reaction on the drive and no friction of its own), integrated with ``substeps``
 semi-implicit Euler steps inside each sample, the reference held constant over a sample.
@@ -78,13 +79,14 @@ class StageParams(NamedTuple):
     tool_mass: tuple = (0.0, 0.0)  #: mass carried beyond the structural mode's compliance, kg (0: the mode is a one-way tip deflection, no reaction)
     tool_coulomb: tuple = (0.0, 0.0)  #: Coulomb friction of that mass's own guides, N (needs tool_mass > 0)
     tool_stiction: tuple = (0.0, 0.0)  #: its static (Stribeck peak) friction, N
+    friction_feedforward: tuple = (0.0, 0.0)  #: the controller's Coulomb-friction feed-forward from the reference's velocity, N (0: none)
     substeps: int = 10  #: integration steps per sample
 
 
 _POSITIVE = ("mass", "kp", "kv", "ki", "force_max", "stribeck_velocity", "smooth_velocity",
              "cogging_pitch", "mode_frequency", "mode_damping")
 _NONNEGATIVE = ("force_constant_drop", "viscous", "coulomb", "stiction", "cogging", "tool_mass", "tool_coulomb",
-                "tool_stiction")  # bow and abbe may take either sign
+                "tool_stiction", "friction_feedforward")  # bow and abbe may take either sign
 
 
 def _checked(params: StageParams | None) -> StageParams:
@@ -131,7 +133,7 @@ def _substep(params: StageParams, state, u, u_dot):
     moving = p.mass + jnp.array([p.mass[1], 0.0])
     v_ref = p.kp * (u - q) + u_dot
     err = v_ref - v
-    command = p.kv * err + p.ki * integ
+    command = p.kv * err + p.ki * integ + p.friction_feedforward * jnp.tanh(u_dot / p.smooth_velocity)
     x = command / p.force_max
     gain = 1.0 - p.force_constant_drop * (q / STROKE_HALF) ** 2
     limited = p.force_max * x / (1.0 + x**4) ** 0.25  # the amplifier's current limit, rounded
