@@ -84,7 +84,7 @@ def study(
     member at a time, unbatched). A batch's solver loops run until its slowest member is
     done, and under ``vmap`` the active-set solver's triangular solves run as substitution
     (docs/engine.md): where the QPs have hundreds of active rows (LM at η0 = 1 on the case
-    study) ``width=1`` took 0.28 of the batched study's time (docs/reproduction.md). Where ``width`` does not divide
+    study) ``width=1`` took 0.27–0.30 of the batched study's time (docs/reproduction.md). Where ``width`` does not divide
     ``P·R`` the last chunk is filled with copies of the last member, whose work is
     discarded. Results agree with the batched study's up to rounding (XLA rounds a program
     differently for different batch widths, as in :func:`jaxilc.sweep`).
