@@ -333,7 +333,7 @@ def _forward_back(L, used, col):
     r""":math:`w = L^{-1}c` and :math:`r = L^{-\top}w = S^{-1}c` on the used slots (the
     leading ones; ``L`` is the identity on the others). One problem: LAPACK's triangular
     solves. A batch: substitution over the rows up to the most used slots of any member,
-    every member at once (not slower, in the case study's batched studies, than one
+    every member at once (about as fast, in the case study's batched studies, as one
     LAPACK call a member: docs/engine.md)."""
     w = jnp.where(used, _linalg.solve_lower(L, jnp.where(used, col, 0.0)), 0.0)
     r = jnp.where(used, _linalg.solve_lower_t(L, w), 0.0)
