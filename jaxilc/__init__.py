@@ -31,10 +31,12 @@ from jaxilc._qp import build_full as build_full
 from jaxilc._qp import ruiz_equilibrate as ruiz_equilibrate
 from jaxilc._qp import unscale_solution as unscale_solution
 from jaxilc._run import ILCResult as ILCResult
+from jaxilc._run import RejectedStepsWarning as RejectedStepsWarning
 from jaxilc._run import run as run
 from jaxilc._schedules import constant as constant
 from jaxilc._schedules import per_iteration as per_iteration
 from jaxilc._schedules import power_decay as power_decay
+from jaxilc._solver import Path as Path
 from jaxilc._solver import QPSolver as QPSolver
 from jaxilc._solver import Status as Status
 from jaxilc._solver import solve_qp as solve_qp

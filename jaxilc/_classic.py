@@ -75,7 +75,8 @@ class _Law(Policy):
         status = jnp.where(measured, jnp.int32(Status.SOLVED), jnp.int32(Status.BAD_MEASUREMENT))
         new = LawState(state.u + du, y, state.k + measured.astype(state.k.dtype))
         info = StepInfo(du, jnp.zeros_like(y), jnp.sqrt(jnp.sum(du**2)), jnp.ones(()), status,
-                        jnp.zeros((), jnp.int32))
+                        jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
+                        self.problem.limit_excess(new.u))
         return new, info
 
     def _weighted_error(self, e: jax.Array) -> jax.Array:
@@ -401,7 +402,8 @@ class ModelFreeILC(Policy):
         status = jnp.where(measured, jnp.int32(Status.SOLVED), jnp.int32(Status.BAD_MEASUREMENT))
         # a trial's measurement is no step: report the last gradient step (tol freezes on it)
         step_norm = jnp.where(stepped, norm, state.last_norm)
-        info = StepInfo(du, jnp.zeros_like(y), step_norm, jnp.ones(()), status, jnp.zeros((), jnp.int32))
+        info = StepInfo(du, jnp.zeros_like(y), step_norm, jnp.ones(()), status, jnp.zeros((), jnp.int32),
+                        jnp.zeros((), jnp.int32), self.problem.limit_excess(self.input(new)))
         return new, info
 
 

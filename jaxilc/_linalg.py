@@ -109,6 +109,15 @@ def solve(A: jax.Array, b: jax.Array) -> jax.Array:
 
 
 @one_at_a_time
+def qr_pivoted(A: jax.Array):
+    r"""``R`` and the pivots of :math:`A\Pi = QR` with column pivoting (LAPACK's geqp3):
+    the :math:`|R_{jj}|` do not increase, so the leading pivot columns are the most
+    independent."""
+    R, pivots = jax.scipy.linalg.qr(A, mode="r", pivoting=True)
+    return R, pivots
+
+
+@one_at_a_time
 def _eigh(M):
     w, V = jnp.linalg.eigh(M)
     return w, V

@@ -24,6 +24,7 @@ input, so a transient failure costs one experiment and never a bad step.
 from __future__ import annotations
 
 import abc
+import warnings
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -32,13 +33,15 @@ import jax
 import jax.numpy as jnp
 
 from jaxilc import _linalg
-from jaxilc._checks import as_array, check_nonnegative, check_shape
+from jaxilc._checks import as_array, check_nonnegative, check_shape, is_concrete
 from jaxilc._problem import TrackingProblem
 from jaxilc._qp import (
+    QP,
     QPSolution,
     Step,
     build_condensed,
     build_full,
+    limit_rows,
     step_from_condensed,
     step_from_full,
 )
@@ -72,9 +75,11 @@ class KeptQP(NamedTuple):
 
 class ILCState(NamedTuple):
     """Policy state: ``u`` ``(N, m_u)``, ``p`` ``(N, m)``, multipliers, steps taken ``k``;
-    ``kept`` is the QP data a constant Jacobian fixes (``None`` when it changes) and
+    ``kept`` is the QP data a constant Jacobian fixes (``None`` when it changes),
     ``working_set`` the last QP's final active set and factor, which starts the next QP when
-    the active-set backend solves with a kept set-up (``None`` otherwise)."""
+    a solver inside XLA solves with a kept set-up (``None`` otherwise), and ``moved`` the
+    number of limit rows that entered or left the active set at the last step (the
+    ``"auto"`` solver's choice of path)."""
 
     u: jax.Array
     p: jax.Array
@@ -83,10 +88,15 @@ class ILCState(NamedTuple):
     k: jax.Array
     kept: KeptQP | None = None
     working_set: WorkingSet | None = None
+    moved: jax.Array | None = None
 
 
 class StepInfo(NamedTuple):
-    """What one step did: the QP step, its norm ``||Δz*||``, ``η``, status, solver iterations."""
+    """What one step did: the QP step, its norm ``||Δz*||``, ``η``, status, solver
+    iterations (active-set changes plus interior-point iterations; 0 when the hot start is
+    already optimal, e.g. no limit active), the :class:`~jaxilc.Path` that solved the QP
+    (``Path.ACTIVE_SET`` for the laws that solve none) and the next input's
+    :meth:`~jaxilc.TrackingProblem.limit_excess` (0 when it meets every v/a/j limit)."""
 
     du: jax.Array
     dp: jax.Array
@@ -94,6 +104,8 @@ class StepInfo(NamedTuple):
     eta: jax.Array
     status: jax.Array
     qp_iterations: jax.Array
+    qp_path: jax.Array
+    limit_excess: jax.Array
 
 
 def model_jacobian(model: Plant, u: jax.Array, mode: str = "fwd") -> jax.Array:
@@ -186,6 +198,11 @@ class Policy(eqx.Module):
         """The input to apply in the next experiment."""
         return state.u
 
+    def first_input(self, u0) -> jax.Array:
+        """The input to apply in the first experiment, from the user's ``u0`` (``u0`` itself
+        unless the policy says otherwise; :func:`jaxilc.run` applies it)."""
+        return u0
+
     def check_input(self, u, name: str = "u0") -> jax.Array:
         """``u`` as float64 after checking its shape against the problem."""
         u = as_array(u, name, ndim=2)
@@ -230,9 +247,11 @@ class SQPILC(Policy):
             (:math:`\nabla^2_u(\lambda^\top f_{model})` through JAX, PSD-projected).
         formulation: ``"condensed"`` (default; Δp eliminated, faster) or ``"full"``
             (the paper's variables ``(Δu, Δp)``).
-        solver: a :class:`QPSolver` or a backend name. Default: ``"active_set"`` (the
-            in-XLA dual active-set method, the fastest exact path; it needs the condensed
-            Hessian :math:`F^\top Q F + R` to be positive definite, which holds when the
+        solver: a :class:`QPSolver` or a backend name. Default: ``"auto"`` (inside XLA:
+            the hot-started active-set method where the active set moves little, an
+            interior-point crash start finished by the active-set method where it moves a
+            lot; exact to round-off; it needs the condensed Hessian
+            :math:`F^\top Q F + R` to be positive definite, which holds when the
             model's Jacobian has full column rank on the null space of :math:`R`, and
             reports ``Status.SOLVER_ERROR`` otherwise) for the condensed form,
             ``"proxsuite"`` (the reference) for the full form, whose ``diag(R, Q)`` is
@@ -244,6 +263,14 @@ class SQPILC(Policy):
             Jacobian is evaluated once, at the first input, and the QP's Hessian, rows and
             factorisation are set up once per run (:class:`KeptQP` in the state) instead
             of once per QP. Implied by an array ``jacobian``.
+        feasible_start: apply ``u0`` projected onto the v/a/j limits
+            (:meth:`first_input`, default True). The QP keeps :math:`u_k + \Delta u` within
+            the limits, so with :math:`\eta_k \le 1` every input
+            :math:`u_{k+1} = (1 - \eta_k) u_k + \eta_k (u_k + \Delta u)` meets them once the
+            first one does; an infeasible ``u0`` would otherwise leave every input of a run
+            with :math:`\eta_0 < 1` outside them (approaching them geometrically). False:
+            ``u0`` is applied as given. ``StepInfo.limit_excess`` and
+            ``ILCResult.limit_excess`` say how far any applied input is over a limit.
 
     One experiment at a time::
 
@@ -267,6 +294,7 @@ class SQPILC(Policy):
     formulation: str = eqx.field(static=True)
     solver: QPSolver = eqx.field(static=True)
     constant_jacobian: bool = eqx.field(static=True)
+    feasible_start: bool = eqx.field(static=True)
 
     def __init__(
         self,
@@ -280,6 +308,7 @@ class SQPILC(Policy):
         tol: float = 0.0,
         jacobian="fwd",
         constant_jacobian: bool = False,
+        feasible_start: bool = True,
     ):
         check_problem(problem)
         check_model(model)
@@ -287,8 +316,9 @@ class SQPILC(Policy):
             raise ValueError(f"hessian must be 'zero' or 'exact', got {hessian!r}")
         if formulation not in ("condensed", "full"):
             raise ValueError(f"formulation must be 'condensed' or 'full', got {formulation!r}")
-        if not isinstance(constant_jacobian, bool):
-            raise ValueError(f"constant_jacobian must be a bool, got {constant_jacobian!r}")
+        for name, flag in (("constant_jacobian", constant_jacobian), ("feasible_start", feasible_start)):
+            if not isinstance(flag, bool):
+                raise ValueError(f"{name} must be a bool, got {flag!r}")
         jacobian = check_jacobian(jacobian, problem)
         constant_jacobian = constant_jacobian or eqx.is_array(jacobian)
         if constant_jacobian and hessian == "exact":
@@ -297,7 +327,7 @@ class SQPILC(Policy):
                 "use hessian='zero'"
             )
         if solver is None:
-            solver = QPSolver("active_set" if formulation == "condensed" else "proxsuite")
+            solver = QPSolver("auto" if formulation == "condensed" else "proxsuite")
         solver = as_solver(solver)
         if solver.in_xla and formulation == "full":
             raise ValueError(
@@ -314,6 +344,7 @@ class SQPILC(Policy):
         self.tol = check_tol(tol)
         self.jacobian = jacobian
         self.constant_jacobian = constant_jacobian
+        self.feasible_start = feasible_start
 
     # -- checks ----------------------------------------------------------------------------
     def check_input(self, u, name: str = "u0") -> jax.Array:
@@ -329,9 +360,26 @@ class SQPILC(Policy):
         return rows + (0 if self.problem.workspace is None else N * self.problem.n_outputs)
 
     # -- policy ----------------------------------------------------------------------------
+    def first_input(self, u0) -> jax.Array:
+        r"""The first input to apply: with ``feasible_start`` (default) the input nearest
+        ``u0`` that meets the v/a/j limits, :math:`\arg\min_u \|u - u_0\|_2` over them
+        (``u0`` itself when it meets them), else ``u0``. On a machine, apply it, measure
+        ``y0`` and call :meth:`init` with it."""
+        if not self.feasible_start or not self.problem.limits():
+            return u0
+        return project_onto_limits(self.problem, u0)
+
     def init(self, u0, y0) -> ILCState:
-        """State before the first step: ``u = u0``, ``p = y0`` (the first measurement)."""
+        """State before the first step: ``u = u0``, ``p = y0`` (the first measurement).
+        Warns when ``u0`` breaks a limit and ``feasible_start`` is on: apply
+        :meth:`first_input` first, or the limits are not kept from the first step on."""
         u0, y0 = self.check_start(u0, y0)
+        if self.feasible_start and is_concrete(u0):
+            excess = float(self.problem.limit_excess(u0))
+            if excess > 1e-6:
+                warnings.warn(f"u0 is {excess:.3g} (relative) over a v/a/j limit: apply "
+                              "policy.first_input(u0) before the first experiment so that every input "
+                              "meets the limits", stacklevel=2)
         kept = self._keep(u0) if self.constant_jacobian else None
         n_rows = self._n_rows(u0.shape[1])
         working_set = None
@@ -346,6 +394,7 @@ class SQPILC(Policy):
             k=jnp.zeros((), jnp.int32),
             kept=kept,
             working_set=working_set,
+            moved=jnp.zeros((), jnp.int32),
         )
 
     def _jacobian_at(self, u: jax.Array) -> jax.Array:
@@ -408,7 +457,7 @@ class SQPILC(Policy):
         """The QP step ``(Δu, Δp, λ*, σ*)`` at ``state`` for measurement ``y``, with status
         and solver iterations; ``solver`` overrides the policy's (e.g. to compare backends);
         where ``active`` is False no QP is solved (a converged member of a batch)."""
-        step, status, iters, _ = self._solve_subproblem(state, y, solver, active)
+        step, status, iters, _, _ = self._solve_subproblem(state, y, solver, active)
         return step, status, iters
 
     def _solve_subproblem(self, state, y, solver=None, active=None):
@@ -422,23 +471,24 @@ class SQPILC(Policy):
         if solver.in_xla and not solver.scaling:
             kept = None if state.kept is None else state.kept.setup
             start = state.working_set if kept is not None and solver.warm_start else None
-            sol, status, iters, working_set = solve_qp_from(
+            sol, status, iters, working_set, path = solve_qp_from(
                 qp, solver, warm, kept=kept, bands=self._bands(u.shape[1]), active=active, start=start,
+                moved=state.moved,
             )
             working_set = working_set if start is not None else state.working_set
         else:
-            sol, status, iters, _ = solve_qp_from(qp, solver, warm, active=active)
+            sol, status, iters, _, path = solve_qp_from(qp, solver, warm, active=active)
         if self.formulation == "condensed":
             step = step_from_condensed(self.problem, sol, u, p, y, F)
         else:
             step = step_from_full(self.problem, sol, u.size)
-        return step, status, iters, working_set
+        return step, status, iters, working_set, path
 
     def update(self, state: ILCState, y: jax.Array, active=True) -> tuple[ILCState, StepInfo]:
         """One SQP-ILC update (pure); a failed step leaves the state as it was."""
         measured = jnp.all(jnp.isfinite(y))
         y = jnp.where(measured, y, state.p)
-        step, status, iters, working_set = self._solve_subproblem(state, y, active=active)
+        step, status, iters, working_set, path = self._solve_subproblem(state, y, active=active)
         status = jnp.where(measured, status, jnp.int32(Status.BAD_MEASUREMENT))
         ok = status == Status.SOLVED
         keep = lambda a, b: jnp.where(ok, a, b)
@@ -452,9 +502,32 @@ class SQPILC(Policy):
             k=state.k + ok.astype(state.k.dtype),
             kept=state.kept,
             working_set=jax.tree.map(keep, working_set, state.working_set),
+            moved=keep(_moved_rows(state.sigma, step.sigma), state.moved),
         )
         norm = jnp.sqrt(jnp.sum(du**2) + jnp.sum(dp**2))
-        return state, StepInfo(du, dp, norm, eta, status, iters)
+        return state, StepInfo(du, dp, norm, eta, status, iters, path, self.problem.limit_excess(state.u))
+
+
+def project_onto_limits(problem: TrackingProblem, u: jax.Array) -> jax.Array:
+    r""":math:`\arg\min_v \|v - u\|_2` subject to the v/a/j limits of ``problem`` (a QP over
+    :math:`\Delta = v - u` with the limits' banded rows, solved inside XLA); ``u`` where the
+    solve fails."""
+    n = u.size
+    G, lo, hi = limit_rows(problem, u)
+    free = jnp.full(n, jnp.inf, u.dtype)
+    qp = QP(jnp.eye(n, dtype=u.dtype), jnp.zeros(n, u.dtype), jnp.zeros((0, n), u.dtype), jnp.zeros(0, u.dtype),
+            G, lo, hi, -free, free)
+    bands = Bands(tuple(order for order, _ in problem.limits()), u.shape[1], problem.dt)
+    sol, status, _, _, _ = solve_qp_from(qp, QPSolver("auto"), bands=bands)
+    return u + jnp.where(status == Status.SOLVED, sol.x.reshape(u.shape), 0.0)
+
+
+def _moved_rows(before: jax.Array, after: jax.Array) -> jax.Array:
+    """How many rows are active (nonzero multiplier) in one of ``before``, ``after`` only."""
+    def active(z):
+        return jnp.abs(z) > 1e-9 * jnp.max(jnp.abs(z), initial=0.0)
+
+    return jnp.sum(active(before) != active(after)).astype(jnp.int32)
 
 
 @eqx.filter_jit

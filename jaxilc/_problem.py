@@ -65,7 +65,10 @@ class TrackingProblem:
         dt: sample time in seconds, positive.
         Qa: output weight: scalar, per-output-axis ``(m,)`` or a PSD ``(m, m)`` matrix.
         Ra: input-acceleration weight: scalar, per-input-axis ``(m_u,)`` or ``(m_u, m_u)``.
-        v_max, a_max, j_max: limits on :math:`|\partial u|, |\partial^2 u|, |\partial^3 u|`;
+        v_max, a_max, j_max: limits on the input's velocity, acceleration and jerk,
+            :math:`|\partial^n u(i)| \le \ell_n` with :math:`\partial^n` the n-th forward
+            difference divided by :math:`dt^n` (every difference that exists: ``N - n`` of
+            them), in the input's unit per :math:`s^n` (m/s, m/s², m/s³ for an input in m);
             ``None`` (absent), a scalar or per input axis; ``inf`` entries leave an axis free.
         workspace: ``(lower, upper)`` box on the output samples, each a scalar or ``(m,)``
             (the same box for every sample) or ``(N, m)`` (a box per sample: a tube around
@@ -231,6 +234,18 @@ class TrackingProblem:
     def rms(self, y: jax.Array) -> jax.Array:
         r""":math:`\sqrt{\tfrac1N \sum_i \|y(i) - \Xi(i)\|^2}` (same units as the target)."""
         return jnp.sqrt(jnp.mean(jnp.sum((y - self.target) ** 2, axis=-1), axis=-1))
+
+    def limit_excess(self, u: jax.Array) -> jax.Array:
+        r"""Largest relative excess of ``u`` over its v/a/j limits,
+        :math:`\max(0, \max_{n,i,a} |\partial^n u_a(i)| / \ell_{n,a} - 1)`: 0 when every
+        limit holds (up to the QP's round-off, about 1e-11), 0.05 for an input 5 % over a limit."""
+        worst = [jnp.zeros(())]
+        for order, lim in self.limits():
+            d = jnp.abs(self.difference(u, order))
+            lim = jnp.broadcast_to(lim, d.shape)
+            ratio = jnp.where(lim > 0, d / jnp.where(lim > 0, lim, 1.0), jnp.where(d > 0, jnp.inf, 0.0))
+            worst.append(jnp.max(ratio) - 1.0)
+        return jnp.maximum(jnp.max(jnp.stack(worst)), 0.0)
 
     def constraint_violation(self, u: jax.Array, p: jax.Array | None = None) -> jax.Array:
         """Largest violation of any input limit (and workspace, if ``p`` given); ``<= 0`` is feasible."""

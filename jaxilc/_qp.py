@@ -73,7 +73,7 @@ class Step(NamedTuple):
     sigma: jax.Array
 
 
-def _limit_rows(problem: TrackingProblem, u: jax.Array):
+def limit_rows(problem: TrackingProblem, u: jax.Array):
     """Input-limit rows ``G Δu`` with bounds ``±lim - G u``; zero rows when no limit is set."""
     N, m_u = u.shape
     blocks, lows, highs = [], [], []
@@ -105,7 +105,7 @@ def build_full(problem, u, p, y, F, R) -> QP:
     _, Q = problem.cost_hessian(u.shape[1])
     n_u, n_p = F.shape[1], F.shape[0]
     P = jnp.block([[R, jnp.zeros((n_u, n_p))], [jnp.zeros((n_p, n_u)), Q]])
-    G, lo, hi = _limit_rows(problem, u)
+    G, lo, hi = limit_rows(problem, u)
     C = jnp.concatenate([G, jnp.zeros((G.shape[0], n_p))], axis=1)
     inf_u = jnp.full((n_u,), jnp.inf)
     ws = _workspace_bounds(problem, p)
@@ -130,7 +130,7 @@ def build_condensed(problem, u, p, y, F, R) -> QP:
     P = R + F.T @ _apply_output_weight(problem, F)
     # q = g_u + F^T (g_p + Q^T r): products with vectors only (and no transposed copy of F)
     q = g_u.ravel() + (g_p.ravel() + _apply_output_weight(problem, r[:, None], transpose=True)[:, 0]) @ F
-    G, lo, hi = _limit_rows(problem, u)
+    G, lo, hi = limit_rows(problem, u)
     ws = _workspace_bounds(problem, y)
     if ws is not None:
         G, lo, hi = (jnp.concatenate(t) for t in ((G, F), (lo, ws[0]), (hi, ws[1])))

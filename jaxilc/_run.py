@@ -8,6 +8,7 @@ compose with :func:`run`.
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import equinox as eqx
@@ -25,8 +26,11 @@ class ILCResult(NamedTuple):
 
     ``u``, ``y`` (measured), ``p``: ``(K+1, N, ·)`` with ``u[0] = u0``, ``p[0] = y[0]``;
     ``rms``: ``(K+1,)`` of the noise-free ``plant(u[k])``; ``step_norm`` ``||Δz*||``,
-    ``eta``, ``status`` (:class:`Status`) and ``qp_iterations``: ``(K,)`` per iteration.
-    Iterations after convergence (``status == CONVERGED``) report ``step_norm = eta = 0``.
+    ``eta``, ``status`` (:class:`Status`), ``qp_iterations`` and ``qp_path``
+    (:class:`Path`): ``(K,)`` per iteration. Iterations after convergence
+    (``status == CONVERGED``) report ``step_norm = eta = 0``. ``limit_excess`` ``(K+1,)``:
+    each applied input's :meth:`~jaxilc.TrackingProblem.limit_excess` (0: every v/a/j
+    limit met). ``u[0]`` is the first input applied, ``policy.first_input(u0)``.
     """
 
     u: jax.Array
@@ -37,6 +41,8 @@ class ILCResult(NamedTuple):
     eta: jax.Array
     status: jax.Array
     qp_iterations: jax.Array
+    qp_path: jax.Array
+    limit_excess: jax.Array
 
 
 def run(
@@ -64,7 +70,28 @@ def run(
         if noisy:
             raise ValueError("key is required when noise_std is not zero")
         key = jax.random.key(0)
-    return _run_jit(policy, plant, u0, iterations, key, noise_std, noisy)
+    result = _run_jit(policy, plant, u0, iterations, key, noise_std, noisy)
+    warn_rejected(result.status, "run")
+    return result
+
+
+class RejectedStepsWarning(UserWarning):
+    """Steps of a :func:`run` or :func:`study` were rejected (the input stayed where it was)."""
+
+
+def warn_rejected(status, where: str) -> None:
+    """One :class:`RejectedStepsWarning` naming how many steps of ``status`` were rejected,
+    for which :class:`Status`; nothing inside a trace (the codes are not known there)."""
+    if not is_concrete(status):
+        return
+    codes = np.asarray(status)
+    rejected = Status.rejected(codes)
+    if not rejected.any():
+        return
+    found, counts = np.unique(codes[rejected], return_counts=True)
+    reasons = "; ".join(f"{n} x {Status(int(c)).name}: {Status(int(c)).message}" for c, n in zip(found, counts))
+    warnings.warn(f"{where}: {int(rejected.sum())} of {codes.size} steps were rejected ({reasons})",
+                  RejectedStepsWarning, stacklevel=3)
 
 
 def check_run(policy, plant, u0, iterations, noise_std):
@@ -102,7 +129,8 @@ def run_loop(policy: Policy, plant: Plant, u0, iterations: int, key, noise_std, 
         # weights, a kept QP set-up) to each member; `active` lets the policy skip its work
         new, info = policy.update(state, y, active=~done)
         frozen = StepInfo(jnp.zeros_like(info.du), jnp.zeros_like(info.dp), 0.0 * info.step_norm,
-                          0.0 * info.eta, jnp.int32(Status.CONVERGED), jnp.zeros((), jnp.int32))
+                          0.0 * info.eta, jnp.int32(Status.CONVERGED), jnp.zeros((), jnp.int32),
+                          jnp.zeros((), jnp.int32), problem.limit_excess(policy.input(state)))
         # what the update passed through (data fixed for the run) stays as it is: a `where`
         # would, under vmap, copy it for every member
         pick = lambda a, b: a if a is b else jnp.where(done, a, b)
@@ -111,16 +139,19 @@ def run_loop(policy: Policy, plant: Plant, u0, iterations: int, key, noise_std, 
         done = done | ((info.status == Status.SOLVED) & (info.step_norm < policy.tol))
         y_next, rms = experiment(policy.input(state), k)
         outputs = (policy.input(state), y_next, state.p, rms, info.step_norm, info.eta, info.status,
-                   info.qp_iterations)
+                   info.qp_iterations, info.qp_path)
         return (state, y_next, done), outputs
 
+    u0 = policy.first_input(u0)
     y0, rms0 = experiment(u0, keys[0])
     state0 = policy.init(u0, y0)  # a failed y0 is a status of the first step
-    _, (u, y, p, rms, norm, eta, status, iters) = jax.lax.scan(
+    _, (u, y, p, rms, norm, eta, status, iters, path) = jax.lax.scan(
         iteration, (state0, y0, jnp.zeros((), bool)), keys[1:]
     )
     cat = lambda first, rest: jnp.concatenate([first[None], rest])
-    return ILCResult(cat(u0, u), cat(y0, y), cat(y0, p), cat(rms0, rms), norm, eta, status, iters)
+    u = cat(u0, u)
+    excess = jax.vmap(problem.limit_excess)(u)
+    return ILCResult(u, cat(y0, y), cat(y0, p), cat(rms0, rms), norm, eta, status, iters, path, excess)
 
 
 _run_jit = eqx.filter_jit(run_loop)

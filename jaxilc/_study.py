@@ -17,7 +17,7 @@ import numpy as np
 
 from jaxilc._checks import as_array, check_int
 from jaxilc._policy import Plant, Policy
-from jaxilc._run import ILCResult, check_run, run_loop
+from jaxilc._run import ILCResult, check_run, run_loop, warn_rejected
 
 NOISE_STD = 1e-6
 """Default measurement noise, m: white, per sample and axis. A precision stage's linear
@@ -99,6 +99,7 @@ def study(
     keys = jax.random.split(jax.random.key(seed), realizations)
     result = _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width)
     result = jax.tree_util.tree_map(np.asarray, result)
+    warn_rejected(result.status, "study")
     return StudyResult(values, result, summarize(result.rms))
 
 

@@ -331,7 +331,7 @@ def test_a_chain_of_qps_from_the_last_working_set(gram):
     kept = setup(base, gram=gram)
     rng = np.random.default_rng(1)
     ws = empty_working_set(slots(24, 1 + 40 + 24, None))
-    solve = jax.jit(lambda qp, ws: solve_qp_from(qp, AS, kept=kept, start=ws))
+    solve = jax.jit(lambda qp, ws: solve_qp_from(qp, AS, kept=kept, start=ws)[:4])
     hot, cold = [], []
     for i in range(25):
         qp = base._replace(q=base.q + 2.0 * jnp.asarray(rng.standard_normal(24)),
@@ -371,7 +371,7 @@ def test_a_hot_start_whose_rows_mostly_leave(gram):
 
     base = random_qp(7, n=24, m=60, n_eq=0, scale=30.0)
     kept = setup(base, gram=gram)
-    solve = jax.jit(lambda qp, ws: solve_qp_from(qp, AS, kept=kept, start=ws))
+    solve = jax.jit(lambda qp, ws: solve_qp_from(qp, AS, kept=kept, start=ws)[:4])
     _, _, _, ws = solve(base, empty_working_set(slots(24, 60 + 24, None)))
     start = {(int(r), int(s)) for r, s in zip(ws.idx, ws.side) if r >= 0}
     flipped = base._replace(q=np.cos(0.8) * base.q + np.sin(0.8) * random_qp(8, n=24, m=60, scale=30.0).q)

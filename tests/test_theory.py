@@ -93,3 +93,49 @@ def test_a_constant_jacobian_and_unit_steps_are_constrained_lifted_qp_ilc(linear
         offset = np.asarray(result.y[k]).ravel() - G @ np.asarray(result.u[k]).ravel()
         u_next, _ = reference_optimum(problem, G, offset)
         np.testing.assert_allclose(result.u[k + 1], u_next, atol=1e-7 * np.abs(u_next).max())
+
+
+def reference_projection(problem, u0):
+    """argmin ||v - u0||² under the v/a/j limits, built independently and solved by Clarabel."""
+    N, m_u = u0.shape
+    D = lambda n: np.kron(np.diff(np.eye(N), n, axis=0) / DT**n, np.eye(m_u))
+    rows, h = [], []
+    for n, lim in problem.limits():
+        rows += [D(n), -D(n)]
+        h += [np.full((N - n) * m_u, float(lim))] * 2
+    v = qpsolvers.solve_qp(np.eye(N * m_u), -np.asarray(u0).ravel(), np.vstack(rows), np.concatenate(h),
+                           solver="clarabel", tol_gap_abs=1e-13, tol_gap_rel=1e-13, tol_feas=1e-13)
+    return v.reshape(N, m_u)
+
+
+def test_every_applied_input_meets_the_limits_from_an_infeasible_start_at_small_steps(nonlinear_system):
+    """From a start 57 % over the acceleration limit, with eta0 = 0.3: the first input is
+    the projection of u0 onto the limits (Clarabel's), and every later input meets them
+    (limit_excess reports it); without feasible_start every input of the run breaks a
+    limit, and limit_excess says by how much."""
+    problem, plant, model = nonlinear_system
+    N = problem.n_samples
+    t = np.arange(N)[:, None] * DT
+    u0 = jnp.asarray(np.hstack([2.5e-3 * np.sin(2 * np.pi * 4 * t), 2.5e-3 * np.cos(2 * np.pi * 4 * t)]))
+    assert float(problem.limit_excess(u0)) > 0.5
+    steps = jaxilc.power_decay(0.3, 0.5)
+    policy = jaxilc.SQPILC(problem, model, step_size=steps)
+    np.testing.assert_allclose(policy.first_input(u0), reference_projection(problem, u0), rtol=0,
+                               atol=1e-7 * float(jnp.abs(u0).max()))
+    result = jaxilc.run(policy, plant, u0, 8)
+    assert np.all(np.asarray(result.status) == jaxilc.Status.SOLVED)
+    np.testing.assert_allclose(result.u[0], policy.first_input(u0))
+    assert float(np.max(result.limit_excess)) < 1e-9
+    loose = jaxilc.SQPILC(problem, model, step_size=steps, feasible_start=False)
+    broken = jaxilc.run(loose, plant, u0, 8)
+    np.testing.assert_allclose(broken.u[0], u0)
+    assert np.all(np.asarray(broken.limit_excess) > 1e-3)
+    for u, excess in zip(broken.u, broken.limit_excess):
+        np.testing.assert_allclose(excess, problem.limit_excess(u))
+        assert float(problem.constraint_violation(u)) > 0
+    # one experiment at a time: init warns about an infeasible u0, StepInfo reports the excess
+    with pytest.warns(UserWarning, match="first_input"):
+        state = policy.init(u0, plant(u0))
+    state, info = policy.step(state, plant(u0))
+    np.testing.assert_allclose(info.limit_excess, problem.limit_excess(policy.input(state)))
+    assert float(info.limit_excess) > 1e-3

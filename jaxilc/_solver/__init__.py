@@ -37,15 +37,15 @@ import numpy as np
 from jaxilc import _linalg
 from jaxilc._checks import check_int
 from jaxilc._qp import QP, QPSolution, ruiz_equilibrate, scale_solution, unscale_solution
-from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
+from jaxilc._solver import _active_set, _interior_point, _proxsuite, _qpsolvers
 from jaxilc._solver._active_set import Bands, Setup, WorkingSet, empty_working_set, setup, slots
-from jaxilc._solver._status import Status
+from jaxilc._solver._status import Path, Status
 
-__all__ = ["Bands", "QPSolver", "Setup", "Status", "WorkingSet", "as_solver", "empty_working_set",
+__all__ = ["Bands", "Path", "QPSolver", "Setup", "Status", "WorkingSet", "as_solver", "empty_working_set",
            "setup", "slots", "solve_qp", "solve_qp_from"]
 
-_XLA_BACKENDS = ("active_set",)
-_DEFAULT_TOL = {"active_set": 1e-11}
+_XLA_BACKENDS = ("auto", "active_set", "interior_point")
+_DEFAULT_TOL = dict.fromkeys(_XLA_BACKENDS, 1e-11)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,10 +54,15 @@ class QPSolver:
 
     Args:
         backend: ``"proxsuite"`` (default here) for ProxSuite's own dense API (the reference:
-            warm start, native two-sided rows and box, ``solve_in_parallel`` for batches),
-            ``"active_set"`` for the dual active-set method in JAX (exact to round-off,
-            needs a positive definite Hessian; the policy's default for the condensed
-            form), or any qpsolvers backend name
+            warm start, native two-sided rows and box, ``solve_in_parallel`` for batches);
+            one of the solvers inside XLA, exact to round-off and needing a positive
+            definite Hessian: ``"active_set"`` (the dual active-set method, hot-started
+            from the previous QP), ``"interior_point"`` (an interior-point crash start
+            that finds the active set, then the active-set method from it) or ``"auto"``
+            (the policy's default for the condensed form: the active-set method where the
+            last QP's active set moved by at most ``switch`` rows, else the interior-point
+            path; an active-set solve that overruns ``2·switch`` iterations or its slots is
+            handed to the interior-point path); or any qpsolvers backend name
             (``"proxqp"``, ``"clarabel"``, ``"osqp"``, ...) for comparison.
         eps_abs, eps_rel: stopping tolerances. For ProxSuite and qpsolvers backends: on the
             residuals of the (scaled) problem, default ``eps_abs = 1e-12`` (at N = 314,
@@ -79,9 +84,14 @@ class QPSolver:
         proxsuite_preconditioner: let ProxSuite run its own Ruiz preconditioner too. Off
             by default when ``scaling`` is on: the problem is already equilibrated and
             ProxSuite's C++ pass cost more than the solve itself (≈80 ms at N = 314).
-        max_active: ``"active_set"`` only: slots for the active set (default
-            ``max(128, n/4)``, at most ``n``). A QP with more active rows is reported as
-            ``Status.SOLVER_ERROR``; raise it for problems where most limits bind.
+        max_active: solvers inside XLA: slots of the hot-started active-set solve (default
+            ``max(128, n/4)``, at most ``n``). By default a QP with more active rows is
+            solved again on the interior-point path, with a slot for every row that can
+            be active; with ``max_active`` given, it is reported as ``Status.SOLVER_ERROR``.
+        switch: ``"auto"`` only: how many rows may have entered or left the last QP's
+            active set for the next QP to start on the active-set path (default
+            ``max(16, n/8)``: where more move, an interior-point solve costs less than one
+            active-set iteration per move).
         num_threads: threads for a batched ProxSuite solve (default: every core; XLA is
             idle while the callback runs).
         options: extra keyword arguments for a qpsolvers backend.
@@ -95,6 +105,7 @@ class QPSolver:
     scaling: bool | None = None
     proxsuite_preconditioner: bool | None = None
     max_active: int | None = None
+    switch: int | None = None
     num_threads: int | None = None
     options: tuple[tuple[str, Any], ...] = ()
 
@@ -120,6 +131,8 @@ class QPSolver:
             raise ValueError("solver eps_abs/eps_rel must be non-negative and not both zero")
         if self.max_active is not None:
             check_int(self.max_active, "solver max_active")
+        if self.switch is not None:
+            check_int(self.switch, "solver switch", minimum=0)
         if isinstance(self.max_iter, bool) or int(self.max_iter) < 1:
             raise ValueError(f"solver max_iter must be a positive int, got {self.max_iter}")
 
@@ -208,34 +221,66 @@ def _callback(cfg: QPSolver, qp: QP, warm: QPSolution, active):
     )
 
 
-def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, start):
-    n_eq, m = qp.b.shape[0], qp.l.shape[0]
+def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, start, moved):
+    """A solver inside XLA: ``(solution, code, iterations, working set, path)``."""
+    n, n_eq, m = qp.q.shape[0], qp.b.shape[0], qp.l.shape[0]
     kept = setup(qp, bands) if kept is None else kept
     warm_z = jnp.concatenate([warm.y, warm.z, warm.z_box])
     if not cfg.warm_start:
         warm_z = jnp.zeros_like(warm_z)
-    x, z, code, iters, working_set = _active_set.solve(
-        qp, warm_z, kept, active, start=start, bands=bands, max_iter=int(cfg.max_iter),
-        rtol=cfg.tolerance, max_active=cfg.max_active,
-    )
+    switch = max(16, n // 8) if cfg.switch is None else cfg.switch
+    solve = functools.partial(_active_set.solve, bands=bands, rtol=cfg.tolerance)
+    if cfg.backend == "interior_point":
+        first, budget = jnp.zeros((), bool), 1
+    elif cfg.backend == "auto":
+        first, budget = active & (moved <= switch), min(int(cfg.max_iter), 2 * switch)
+    else:
+        first, budget = active, int(cfg.max_iter)
+    x, z, code, iters, working_set = solve(qp, warm_z, kept, first, start=start, max_iter=budget,
+                                           max_active=cfg.max_active)
+    handed = active & (~first | ((code == _active_set.SLOTS) & (cfg.max_active is None))
+                       | ((code == _active_set.MAX_ITER) & (budget < cfg.max_iter)))
+
+    def interior(state, qp, kept):
+        *_, ws = state
+        z0, taken = _interior_point.crash_start(qp, kept, bands)
+        x, z, code, iters, full = solve(qp, z0, kept, jnp.ones((), bool), max_iter=int(cfg.max_iter),
+                                        max_active=slots(n, n_eq + m + n, n))
+        return x, z, code, taken + iters, _fit(full, ws)
+
+    x, z, code, iters, working_set = _linalg.where_needed(interior)(
+        handed, (x, z, code, iters, working_set), qp, kept)
     sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
-    return sol, code, iters, working_set
+    return sol, code, iters, working_set, handed.astype(jnp.int32) * Path.INTERIOR_POINT
+
+
+def _fit(full: WorkingSet, like: WorkingSet) -> WorkingSet:
+    """The working set ``full`` in ``like``'s slots (its used slots lead), or none where
+    it has more rows than they hold."""
+    k = like.idx.shape[0]
+    fits = jnp.sum(full.idx >= 0) <= k
+    cut = lambda a, b: None if b is None else jnp.where(fits, a[:k], b)
+    return WorkingSet(jnp.where(fits, full.idx[:k], -1), cut(full.side, like.side),
+                      cut(full.s_diag, jnp.zeros_like(like.s_diag)),
+                      jnp.where(fits, full.L[:k, :k], jnp.eye(k, dtype=like.L.dtype)),
+                      None if like.Y is None else cut(full.Y, jnp.zeros_like(like.Y)))
 
 
 # -- differentiable solve ------------------------------------------------------------------
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _solve_diff(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, start):
+def _solve_diff(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, start, moved):
     if cfg.in_xla:
-        sol, status, iters, working_set = _xla_solve(cfg, bands, qp, warm, kept, active, start)
+        sol, status, iters, working_set, path = _xla_solve(cfg, bands, qp, warm, kept, active, start, moved)
     else:
         (sol, status, iters), working_set = _callback(cfg, qp, warm, active), start
-    return sol, status.astype(jnp.float64), iters.astype(jnp.float64), working_set
+        path = jnp.int32(Path.HOST)
+    return sol, status.astype(jnp.float64), iters.astype(jnp.float64), working_set, path.astype(jnp.float64)
 
 
-def _solve_fwd(cfg, bands, qp, warm, kept, active, start):
-    out = _solve_diff(cfg, bands, qp, warm, kept, active, start)
+def _solve_fwd(cfg, bands, qp, warm, kept, active, start, moved):
+    out = _solve_diff(cfg, bands, qp, warm, kept, active, start, moved)
     return out, (qp, out[0])
 
 
@@ -249,8 +294,8 @@ def _solve_bwd(cfg, bands, res, cot):
     thresh = 1e-9 * jnp.maximum(1.0, jnp.max(jnp.abs(z), initial=0.0))
     act = jnp.abs(z) > thresh
     # only the active rows enter the adjoint system: the k largest multipliers, k the most
-    # rows that can be active (independent rows, or the active-set backend's slots)
-    k = slots(n, n_in + n, cfg.max_active) if cfg.in_xla else min(n, n_in + n)
+    # rows that can be active (independent rows, or the slots the user gave an XLA solver)
+    k = slots(n, n_in + n, cfg.max_active) if cfg.in_xla and cfg.max_active else min(n, n_in + n)
     _, idx = jax.lax.top_k(jnp.where(act, jnp.abs(z), -1.0), k)
     used = act[idx]
     Ga = jnp.where(used[:, None], G[idx], 0.0)
@@ -285,7 +330,7 @@ def _solve_bwd(cfg, bands, res, cot):
     )
     # The kept is P's inverse: its influence is P's, already in grad_qp.P; the working set
     # only chooses the path to the same solution.
-    return grad_qp, None, None, None, None
+    return grad_qp, None, None, None, None, None
 
 
 def _adjoint_kkt(qp: QP, Ga, used, gx, gy, gza):
@@ -337,14 +382,16 @@ def solve_qp(
     leading rows of ``C`` (:class:`Bands`). ``active`` (bool, default True) skips the solve
     where False: the solution is zeros, no solver iteration is spent on it.
     """
-    sol, status, iters, _ = solve_qp_from(qp, solver, warm, kept=kept, bands=bands, active=active)
+    sol, status, iters, _, _ = solve_qp_from(qp, solver, warm, kept=kept, bands=bands, active=active)
     return sol, status, iters
 
 
-def solve_qp_from(qp: QP, solver, warm=None, *, kept=None, bands=None, active=None, start=None):
+def solve_qp_from(qp: QP, solver, warm=None, *, kept=None, bands=None, active=None, start=None, moved=None):
     """:func:`solve_qp` that also starts from, and returns, a :class:`WorkingSet` (the
-    ``"active_set"`` backend with a ``kept`` set-up: the previous QP's final active set and
-    its factor; ``None`` otherwise, and for the other backends)."""
+    backends inside XLA with a ``kept`` set-up: the previous QP's final active set and
+    its factor; ``None`` otherwise, and for the other backends), and the :class:`Path` that
+    solved it. ``moved``: how many rows entered or left the previous QP's active set (the
+    ``"auto"`` backend's choice of path; default 0)."""
     cfg = as_solver(solver)
     if cfg.scaling and (kept is not None or bands is not None or start is not None):
         raise ValueError(
@@ -354,11 +401,12 @@ def solve_qp_from(qp: QP, solver, warm=None, *, kept=None, bands=None, active=No
     if warm is None:
         warm = QPSolution.zeros_like(qp)
     active = jnp.ones((), bool) if active is None else jnp.asarray(active, bool)
-    return _solve_jitted(cfg, bands, qp, warm, kept, active, start)
+    moved = jnp.zeros((), jnp.int32) if moved is None else jnp.asarray(moved, jnp.int32)
+    return _solve_jitted(cfg, bands, qp, warm, kept, active, start, moved)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))  # a loop of eager calls compiles once
-def _solve_jitted(cfg, bands, qp, warm, kept, active, start):
+def _solve_jitted(cfg, bands, qp, warm, kept, active, start, moved):
     warm = jax.lax.stop_gradient(warm)
     if kept is not None:
         kept = jax.lax.stop_gradient(kept)
@@ -367,9 +415,11 @@ def _solve_jitted(cfg, bands, qp, warm, kept, active, start):
     if cfg.scaling:  # the solver sees the equilibrated QP; the answer is mapped back exactly
         qp, scaling = ruiz_equilibrate(qp)
         warm = scale_solution(warm, scaling)
-    sol, status, iters, working_set = _solve_diff(cfg, bands, qp, warm, kept, active, start)
+    sol, status, iters, working_set, path = _solve_diff(cfg, bands, qp, warm, kept, active, start, moved)
     if cfg.scaling:
         sol = unscale_solution(sol, scaling)
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in sol]))
-    status = jnp.where(finite, status.astype(jnp.int32), jnp.int32(Status.SOLVER_ERROR))
-    return sol, status, iters.astype(jnp.int32), working_set
+    status = status.astype(jnp.int32)
+    ok = finite & (status != _active_set.SLOTS)  # more active rows than the slots the user gave
+    status = jnp.where(ok, status, jnp.int32(Status.SOLVER_ERROR))
+    return sol, status, iters.astype(jnp.int32), working_set, path.astype(jnp.int32)

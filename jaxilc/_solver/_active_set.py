@@ -38,9 +38,9 @@ What makes it cheap for ILC:
   is negative in the new QP are dropped, all at once (the survivors' factor computed
   afresh), until the start is dual feasible.
 - The active set lives in ``max_active`` slots (default ``max(128, n/4)``, never more
-  than ``n``): a QP whose active set outgrows them stops with an error status, never
-  with a wrong answer. (Slots that grow in stages, nested loops of 64, 256, … slots,
-  deadlocked XLA's CPU runtime under ``vmap`` inside ``scan`` with jaxlib 0.10.2.)
+  than ``n``): a QP whose active set outgrows them stops with the code ``SLOTS``, never
+  with a wrong answer; :func:`jaxilc.solve_qp` then solves it again from the
+  interior-point crash start with a slot for every row that can be active.
 
 The final active set is re-solved once and refined with one Newton step on the KKT
 system with :math:`P` itself, so the answer does not carry the inverse's round-off.
@@ -60,8 +60,9 @@ import numpy as np
 from jaxilc import _linalg
 from jaxilc._qp import QP
 
-# Codes returned by :func:`solve` (mapped onto ``jaxilc.Status`` by the caller).
-SOLVED, MAX_ITER, INFEASIBLE, ERROR = 0, 1, 2, 4
+# Codes returned by :func:`solve` (mapped onto ``jaxilc.Status`` by the caller); SLOTS: the
+# active set outgrew the slots (the caller hands the QP on to a solve with more of them).
+SOLVED, MAX_ITER, INFEASIBLE, ERROR, SLOTS = 0, 1, 2, 4, 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -455,19 +456,38 @@ def empty_working_set(k: int, n: int | None = None, dtype=jnp.float64) -> Workin
 
 
 def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
-    """The rows with a nonzero multiplier in ``warm_z`` (its sign gives the side), with
-    their :math:`S` and its factor."""
-    m_total = warm_z.shape[0]
+    """The rows with the ``k`` largest nonzero multipliers in ``warm_z`` (its sign gives the
+    side), with their :math:`S` and its factor; where their normals are linearly dependent
+    (a degenerate guess, e.g. an interior-point crash start at a vertex), only an
+    independent subset of them, chosen by a QR factorisation with column pivoting."""
     mag = jnp.abs(warm_z)
-    (idx,) = jnp.nonzero(mag > 1e-9 * jnp.max(mag, initial=0.0), size=k, fill_value=m_total)
-    used = idx < m_total
-    idx = jnp.where(used, idx, -1).astype(jnp.int32)
+    value, idx = jax.lax.top_k(jnp.where(mag > 1e-9 * jnp.max(mag, initial=0.0), mag, -1.0), k)
+    idx = jnp.where(value > 0, idx, -1).astype(jnp.int32)
     side = jnp.where(warm_z[jnp.maximum(idx, 0)] > 0, 1.0, -1.0)
-    NA = rows.normals(idx, side, kept.norms)
-    Y = _solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0), NA,
-                    count=jnp.sum(used))
-    S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
-    return WorkingSet(idx, side, jnp.diagonal(S), _factor(S, used), Y.T if kept.gram is None else None)
+
+    def build(idx, side, rows, kept):
+        used = idx >= 0
+        NA = rows.normals(idx, side, kept.norms)
+        Y = _solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0),
+                        NA, count=jnp.sum(used))
+        S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
+        return NA, WorkingSet(idx, side, jnp.diagonal(S), _factor(S, used), Y.T if kept.gram is None else None)
+
+    NA, ws = build(idx, side, rows, kept)
+
+    def independent(ws, NA, matrices, kept):  # (under vmap, batched data must come in as arguments)
+        R, pivots = _linalg.qr_pivoted(NA.T)
+        d = jnp.abs(jnp.diagonal(R))
+        keep = jnp.zeros(k, bool).at[pivots].set(d > 1e-6 * jnp.max(d, initial=0.0)) & (ws.idx >= 0)
+        order = jnp.argsort(~keep, stable=True)
+        return build(jnp.where(keep[order], ws.idx[order], -1), ws.side[order], _Rows(*matrices, rows.bands), kept)[1]
+
+    return _linalg.where_needed(independent)(~_well(ws.L, ws.s_diag), ws, NA, (rows.A, rows.C, rows.dense), kept)
+
+
+def _well(L, s_diag):
+    """Whether the factor ``L`` of :math:`S` is finite and its pivots are not negligible."""
+    return jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diagonal(L)) ** 2 > 1e-13 * jnp.max(s_diag, initial=1.0))
 
 
 def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
@@ -565,7 +585,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
     idx, side, s_diag, L, _, _, Y, mu, _ = jax.lax.while_loop(
         lambda c: c[-1], prune, (idx, side, s_diag, L, rhs, bad, Y, jnp.zeros(k0, dtype), True))
     used = idx >= 0
-    well = jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diagonal(L)) ** 2 > 1e-13 * jnp.max(s_diag, initial=1.0))
+    well = _well(L, s_diag)
     used &= well  # an ill-conditioned warm set: start cold
     L = jnp.where(well, L, jnp.eye(k0, dtype=dtype))
     mu = jnp.where(used, mu, 0.0)
@@ -678,7 +698,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         z = jnp.zeros(m_total, dtype).at[jnp.where(used, st.idx, m_total)].add(
             jnp.where(used, st.side * mu / norms[jnp.maximum(st.idx, 0)], 0.0), mode="drop")
         finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(z))
-        code = jnp.where(finite & st.done, st.code, ERROR)
+        code = jnp.where(st.full, SLOTS, jnp.where(finite & st.done, st.code, ERROR))
         return x, z, code, st.it, WorkingSet(st.idx, st.side, st.s_diag, L, st.Y)
 
     state = jax.lax.while_loop(running, body, state)

@@ -7,6 +7,14 @@ import enum
 import numpy as np
 
 
+class Path(enum.IntEnum):
+    """Which solver path solved a QP (``StepInfo.qp_path``, ``ILCResult.qp_path``)."""
+
+    ACTIVE_SET = 0  #: the active-set method, hot-started from the previous QP
+    INTERIOR_POINT = 1  #: an interior-point crash start, then the active-set method from it
+    HOST = 2  #: a host backend (ProxSuite or qpsolvers) through a callback
+
+
 class Status(enum.IntEnum):
     """Per-iteration status codes reported by the policy and by :func:`jaxilc.run`;
     ``Status(code).message`` says what happened and what it means for the step."""
