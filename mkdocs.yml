@@ -26,6 +26,7 @@ nav:
       - Differentiate through a run: how-to/differentiate.md
       - The policies, and when to use each: how-to/policies.md
   - The method: engine.md
+  - Benchmarks: benchmarks.md
   - Tuning by gradient: tuning.md
   - The case study: case_study.md
   - The reproduction: reproduction.md

@@ -51,6 +51,17 @@ def as_array(
     return jnp.asarray(arr)
 
 
+def as_trajectory(x, name: str) -> jax.Array:
+    """``x`` as a float64 ``(N, m)`` array (N samples by m axes); ``ValueError`` naming
+    ``name``, with the likely fix, if it has another number of dimensions."""
+    arr = as_array(x, name)
+    if arr.ndim != 2:
+        hint = f"; for a single axis pass {name}[:, None]" if arr.ndim == 1 else ""
+        raise ValueError(f"{name} must be an (N, m) array, N samples (rows) by m axes (columns); "
+                         f"got shape {arr.shape}{hint}")
+    return arr
+
+
 def check_int(value, name: str, minimum: int = 1, below: int | None = None) -> int:
     """``value`` as an ``int`` in ``[minimum, below)``; ``ValueError`` naming ``name`` if it is
     not an integer (a bool is not) or out of range."""

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxilc import _linalg
-from jaxilc._checks import as_array, check_nonnegative, check_shape, is_concrete
+from jaxilc._checks import as_array, as_trajectory, check_nonnegative, check_shape, is_concrete
 from jaxilc._problem import TrackingProblem
 from jaxilc._qp import (
     QP,
@@ -205,10 +205,11 @@ class Policy(eqx.Module):
 
     def check_input(self, u, name: str = "u0") -> jax.Array:
         """``u`` as float64 after checking its shape against the problem."""
-        u = as_array(u, name, ndim=2)
+        u = as_trajectory(u, name)
         N = self.problem.n_samples
         if u.shape[0] != N:
-            raise ValueError(f"{name} has {u.shape[0]} samples but target has {N}")
+            hint = f": is it transposed? pass {name}.T" if u.shape[1] == N else ""
+            raise ValueError(f"{name} has {u.shape[0]} samples (rows) but the target has {N}{hint}")
         m_u = self.problem.n_inputs
         if m_u is not None and u.shape[1] != m_u:
             raise ValueError(f"{name} has {u.shape[1]} axes but Ra/limits are given for {m_u}")
@@ -217,7 +218,7 @@ class Policy(eqx.Module):
     def check_start(self, u0, y0) -> tuple[jax.Array, jax.Array]:
         """``(u0, y0)`` for :meth:`init`, checked against the problem."""
         u0 = self.check_input(u0)
-        y0 = as_array(y0, "y0", ndim=2)
+        y0 = as_trajectory(y0, "y0")
         check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
         return u0, y0
 
@@ -226,6 +227,9 @@ class Policy(eqx.Module):
         return _update_jit(self, state, self._check_measurement(y, state))
 
     def _check_measurement(self, y, state) -> jax.Array:
+        if state is None or not hasattr(state, "u"):
+            raise ValueError(f"state must be the policy's state, got {type(state).__name__}: start with "
+                             "state = policy.init(u0, y0)")
         y = jnp.asarray(y, jnp.float64)
         check_shape(y.shape, self.problem.target.shape, "y", "the target")
         return y
@@ -364,7 +368,10 @@ class SQPILC(Policy):
         r"""The first input to apply: with ``feasible_start`` (default) the input nearest
         ``u0`` that meets the v/a/j limits, :math:`\arg\min_u \|u - u_0\|_2` over them
         (``u0`` itself when it meets them), else ``u0``. On a machine, apply it, measure
-        ``y0`` and call :meth:`init` with it."""
+        ``y0`` and call :meth:`init` with it. Its derivative in ``u0`` comes from the QP's
+        KKT conditions on the rows with a nonzero multiplier: where the projection is
+        degenerate (a row at its limit with a zero multiplier) the inside-XLA solvers'
+        derivative can miss that row (a host backend's interior multipliers keep it)."""
         if not self.feasible_start or not self.problem.limits():
             return u0
         return project_onto_limits(self.problem, u0)

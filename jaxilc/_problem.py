@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxilc._checks import as_array, check_nonnegative, check_positive, is_concrete
+from jaxilc._checks import as_array, as_trajectory, check_nonnegative, check_positive, is_concrete
 
 _LIMIT_NAMES = ("v_max", "a_max", "j_max")
 
@@ -96,9 +96,11 @@ class TrackingProblem:
         j_max=None,
         workspace=None,
     ):
-        target = as_array(target, "target", ndim=2)
+        target = as_trajectory(target, "target")
         if target.shape[0] < 4:
-            raise ValueError(f"target needs at least 4 samples, got shape {target.shape}")
+            hint = ": is it transposed? pass target.T" if target.shape[1] >= 4 else ""
+            raise ValueError(f"target needs (N, m) with at least N = 4 samples (rows), got shape "
+                             f"{target.shape}{hint}")
         if isinstance(dt, jax.core.Tracer) or np.ndim(dt) != 0:
             raise ValueError("dt must be a Python float (it is static, never traced)")
         dt = float(dt)

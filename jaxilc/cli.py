@@ -17,7 +17,7 @@ def _add_reproduce(sub) -> None:
     p.add_argument("--out", required=True, help="folder for the figures and results.json")
     p.add_argument("--quick", action="store_true",
                    help=f"small run ({QUICK.realizations} realizations, {QUICK.iterations} iterations, "
-                   f"c grid {list(QUICK.c_grid)}; about 3 minutes on 2 cores)")
+                   f"c grid {list(QUICK.c_grid)}; the run prints its own time)")
     p.add_argument("--realizations", type=int, default=None,
                    help=f"noise realizations per study (default {FULL.realizations}, --quick {QUICK.realizations})")
     p.add_argument("--iterations", type=int, default=None,
@@ -39,11 +39,11 @@ def _add_reproduce(sub) -> None:
     p.add_argument("--rounding", type=float, default=FULL.rounding,
                    help=f"the letter's corner rounding, samples of a Gaussian (default {FULL.rounding:g})")
     p.add_argument("--max-active", type=int, default=None,
-                   help="slots of the active-set QP solver (default max(128, n/4)); a run that warns of rejected "
-                   "steps on a large or sharp letter needs more, up to the QP's 628 variables")
+                   help="slots of the hot-started active-set QP solve (default max(128, n/4); a QP with more active "
+                   "rows goes to the interior-point path); a number given here rejects such QPs instead")
     p.add_argument("--width", type=int, default=None,
                    help="members (realizations x c) of each study run at once (default all); 1 runs them one by "
-                   "one, which costs less where the QPs have hundreds of active rows (--max-active 628, eta0 = 1)")
+                   "one")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
 
 

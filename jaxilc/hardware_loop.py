@@ -31,7 +31,7 @@ from jaxilc._solver import Status
 FORMATS = ("npy", "csv")
 STATE = "state.npz"
 LOG = "trials.csv"
-_COLUMNS = ("trial", "status", "step_norm", "eta", "qp_iterations", "measured_rms")
+_COLUMNS = ("trial", "status", "step_norm", "eta", "qp_iterations", "limit_excess", "measured_rms")
 
 
 def load_setup(path) -> tuple[Policy, np.ndarray | None]:
@@ -78,6 +78,12 @@ def write_array(path: Path, a: np.ndarray, fmt: str) -> None:
             np.savetxt(f, a, delimiter=",", fmt="%.17g")
 
 
+def first_input(policy: Policy, u0) -> np.ndarray:
+    """The first input the machine runs: ``policy.first_input`` of the checked ``u0`` (for
+    SQP-ILC, projected onto the limits)."""
+    return np.asarray(policy.first_input(policy.check_input(u0, "u0")), np.float64)
+
+
 def check_folder(folder: Path, policy: Policy, u0, fmt: str) -> None:
     """Refuse, before any work, a folder that cannot be written or whose first input is not
     ``u0``, and a ``u0`` of the wrong shape."""
@@ -85,11 +91,10 @@ def check_folder(folder: Path, policy: Policy, u0, fmt: str) -> None:
         raise ValueError(f"--format must be one of {FORMATS}, got {fmt!r}")
     check_writable_folder(folder, "--dir")
     if u0 is not None:
-        policy.check_input(u0, "u0")
+        u0 = first_input(policy, u0)
     first = trial_file(folder, "u", 0, fmt)
     fresh = not (folder / STATE).exists()
-    if fresh and first.exists() and u0 is not None and not np.array_equal(read_array(first, fmt),
-                                                                          np.asarray(u0, np.float64)):
+    if fresh and first.exists() and u0 is not None and not np.array_equal(read_array(first, fmt), u0):
         raise ValueError(f"{first} holds another first input than u0: use another --dir, or remove it")
     if fresh and not first.exists() and u0 is None:
         raise ValueError(f"{folder} has no {STATE} and no {first.name}: give the first input (--u0, or u0 in the setup)")
@@ -109,7 +114,7 @@ def advance(folder: Path, policy: Policy, u0=None, fmt: str = "npy") -> tuple[in
         state, trial, history = None, 0, []
         u_path = trial_file(folder, "u", 0, fmt)
         if not u_path.exists():
-            write_array(u_path, policy.check_input(u0), fmt)
+            write_array(u_path, first_input(policy, u0), fmt)
     y_path = trial_file(folder, "y", trial, fmt)
     if not y_path.exists():
         return trial, False
@@ -122,6 +127,7 @@ def advance(folder: Path, policy: Policy, u0=None, fmt: str = "npy") -> tuple[in
     write_array(trial_file(folder, "u", trial + 1, fmt), np.asarray(policy.input(state)), fmt)
     history.append({"trial": trial, "status": Status(int(info.status)).name, "step_norm": float(info.step_norm),
                     "eta": float(info.eta), "qp_iterations": int(info.qp_iterations),
+                    "limit_excess": float(info.limit_excess),
                     "measured_rms": float(policy.problem.rms(y))})
     save_state(state_path, policy, state, {"trial": trial + 1, "history": history})
     with atomic_write(folder / LOG, "w") as f:

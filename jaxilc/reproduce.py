@@ -172,7 +172,7 @@ def print_summary(results: dict) -> None:
     if rejected:
         total = results["rejected_steps"]["of_steps_each"]
         print("WARNING: steps rejected (a failed QP or measurement; the input stayed where it was, see "
-              "jaxilc.Status; where the QPs have many active rows, raise --max-active): " + ", ".join(f"{job} {n} of {total[job]}" for job, n in rejected.items()))
+              "jaxilc.Status): " + ", ".join(f"{job} {n} of {total[job]}" for job, n in rejected.items()))
     for f in results["findings"]:
         print(f"[{'reproduced' if f['reproduced'] else 'NOT reproduced':>14s}] {f['finding']}\n{'':17s}{f['evidence']}")
     print(f"\n{results['settings']['seconds']:.0f} s in all")

@@ -21,7 +21,10 @@ def setting(nonlinear_system):
 
 def final_rms(problem, plant, model, *, eta0=0.7, c=0.5, qa=1e6, u0=None, formulation="condensed"):
     prob = jaxilc.TrackingProblem(problem.target, problem.dt, Qa=qa, Ra=1e-2, a_max=problem.a_max, j_max=problem.j_max)
-    policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(eta0, c), solver=SOLVERS[formulation], formulation=formulation)
+    # the start as given (the target breaks the limits; its projection onto them is a
+    # degenerate QP, whose derivative the active-set VJP misses: see SQPILC.first_input)
+    policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(eta0, c), solver=SOLVERS[formulation],
+                           formulation=formulation, feasible_start=False)
     u0 = prob.target if u0 is None else u0
     return jaxilc.run(policy, plant, u0, K).rms[-1]
 

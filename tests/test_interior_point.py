@@ -48,7 +48,7 @@ def test_every_xla_backend_solves_a_qp_with_more_active_rows_than_slots(heavy):
     assert np.sum(np.abs(np.asarray(ref.z)) > 1e-9 * np.abs(np.asarray(ref.z)).max()) > 128
     scale = float(jnp.abs(ref.x).max())
     for backend in ("auto", "active_set", "interior_point"):
-        sol, status, iters, _, path = jaxilc._solver.solve_qp_from(qp, backend, bands=BANDS)
+        sol, status, _, _, path = jaxilc._solver.solve_qp_from(qp, backend, bands=BANDS)
         assert int(status) == jaxilc.Status.SOLVED, backend
         assert int(path) == Path.INTERIOR_POINT, backend
         np.testing.assert_allclose(sol.x, ref.x, rtol=0, atol=1e-8 * scale)

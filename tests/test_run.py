@@ -19,9 +19,14 @@ def test_result_shapes_and_initial_values(nonlinear_system):
     problem, plant, model = nonlinear_system
     res = _run_noisy(problem, plant, model, jax.random.key(0))
     N = problem.n_samples
+    K = res.status.shape[0]
     assert res.u.shape == (K + 1, N, 2) and res.y.shape == (K + 1, N, 2) and res.p.shape == (K + 1, N, 2)
     assert res.rms.shape == (K + 1,) and res.status.shape == (K,) and res.eta.shape == (K,)
-    np.testing.assert_array_equal(res.u[0], problem.target)
+    assert res.qp_path.shape == (K,) and res.limit_excess.shape == (K + 1,)
+    policy = jaxilc.SQPILC(problem, model)
+    assert float(problem.limit_excess(problem.target)) > 0.1  # the target breaks a limit: projected
+    np.testing.assert_allclose(res.u[0], policy.first_input(problem.target), rtol=0, atol=1e-15)
+    assert float(np.max(res.limit_excess)) < 1e-9
     np.testing.assert_array_equal(res.p[0], res.y[0])
     # rms is of the noise-free plant output
     np.testing.assert_allclose(res.rms, jax.vmap(lambda u: problem.rms(plant(u)))(res.u), rtol=1e-12)
@@ -35,8 +40,9 @@ def test_policy_step_by_step_equals_run(nonlinear_system):
     policy = jaxilc.SQPILC(problem, model, step_size=jaxilc.power_decay(1.0, 0.5))
     keys = jax.random.split(key, K + 1)
     experiment = lambda u, k: plant(u) + 2e-6 * jax.random.normal(k, u.shape)
-    y = experiment(problem.target, keys[0])
-    state = policy.init(problem.target, y)
+    u0 = policy.first_input(problem.target)
+    y = experiment(u0, keys[0])
+    state = policy.init(u0, y)
     for k in range(K):
         state, _info = policy.step(state, y)
         np.testing.assert_allclose(policy.input(state), res.u[k + 1], rtol=1e-9, atol=1e-12)
@@ -93,8 +99,8 @@ def test_failed_experiment_keeps_state_and_spares_the_batch(nonlinear_system):
         y = plant(u)
         return jnp.where(broken & (jnp.abs(u[0, 0] - problem.target[0, 0]) > 0), jnp.nan, y)
 
-    def one(broken):
-        policy = jaxilc.SQPILC(problem, model)
+    def one(broken):  # the start as given: the flaky plant fails wherever u[0, 0] moved
+        policy = jaxilc.SQPILC(problem, model, feasible_start=False)
         return jaxilc.run(policy, lambda u: flaky(u, broken), problem.target, 3)
 
     batch = jax.vmap(one)(jnp.array([False, True]))

@@ -133,3 +133,18 @@ def test_input_axes_must_match_per_axis_settings():
     prob = jaxilc.TrackingProblem(TARGET, 0.1, a_max=[1.0, 1.0, 1.0])
     with pytest.raises(ValueError, match="u0 has 2 axes"):
         jaxilc.run(jaxilc.SQPILC(prob, identity), identity, TARGET, 1)
+
+
+def test_shape_errors_say_what_was_expected_and_the_likely_fix(problem):
+    """A transposed or 1-D trajectory and a missing state get messages that name the
+    expected (N, m) shape and suggest the fix."""
+    long = jnp.zeros((500, 3))
+    with pytest.raises(ValueError, match=r"\(N, m\).*transposed\? pass target\.T"):
+        jaxilc.TrackingProblem(long.T, 0.01)
+    with pytest.raises(ValueError, match=r"target must be an \(N, m\) array.*target\[:, None\]"):
+        jaxilc.TrackingProblem(jnp.zeros(500), 0.01)
+    policy = jaxilc.SQPILC(problem, identity)
+    with pytest.raises(ValueError, match=r"u0 has 2 samples.*transposed\? pass u0\.T"):
+        policy.init(TARGET.T, TARGET)
+    with pytest.raises(ValueError, match=r"state must be the policy's state.*policy\.init\(u0, y0\)"):
+        policy.step(None, TARGET)

@@ -230,6 +230,14 @@ def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, sta
         warm_z = jnp.zeros_like(warm_z)
     switch = max(16, n // 8) if cfg.switch is None else cfg.switch
     solve = functools.partial(_active_set.solve, bands=bands, rtol=cfg.tolerance)
+    every_row = slots(n, n_eq + m + n, n)
+    if cfg.backend != "interior_point" and slots(n, n_eq + m + n, cfg.max_active) >= every_row:
+        # a slot for every row that can be active: the active set cannot overflow, and on a QP
+        # this small an interior-point solve saves little (nor is it compiled)
+        x, z, code, iters, working_set = solve(qp, warm_z, kept, active, start=start, max_iter=int(cfg.max_iter),
+                                               max_active=cfg.max_active)
+        sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
+        return sol, code, iters, working_set, jnp.zeros((), jnp.int32)
     if cfg.backend == "interior_point":
         first, budget = jnp.zeros((), bool), 1
     elif cfg.backend == "auto":
@@ -245,7 +253,7 @@ def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, sta
         *_, ws = state
         z0, taken = _interior_point.crash_start(qp, kept, bands)
         x, z, code, iters, full = solve(qp, z0, kept, jnp.ones((), bool), max_iter=int(cfg.max_iter),
-                                        max_active=slots(n, n_eq + m + n, n))
+                                        max_active=every_row)
         return x, z, code, taken + iters, _fit(full, ws)
 
     x, z, code, iters, working_set = _linalg.where_needed(interior)(

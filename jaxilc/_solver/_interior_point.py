@@ -35,8 +35,9 @@ from jaxilc import _linalg
 from jaxilc._qp import QP
 
 # Iterations of the interior-point method: on the case study's full-step QPs (hundreds of
-# rows entering and leaving) the relative gap reaches 1e-9 in 9-12 of them.
-ITERATIONS = 14
+# rows entering and leaving) 12 of them leave the active-set finish 0 rows to change, 11
+# leave it 0-12 and 10 up to 22 (each costing about a fifth of an interior-point iteration)
+ITERATIONS = 12
 GAP = 1e-10  # relative complementarity gap at which the iterations stop early
 
 

@@ -73,7 +73,8 @@ def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_I
     for tube, walking in [(t, True) for t in walk] + [(t, False) for t in bounds]:  # jacobian None: jacfwd
         prob = jaxilc.TrackingProblem(path, DT, Qa=1e-2, Ra=1.0, v_max=v_max, a_max=a_max,
                                       workspace=(path - tube, path + tube))
-        policy = jaxilc.SQPILC(prob, model, step_size=1.0, **({} if jacobian is None else {"jacobian": jacobian}))
+        policy = jaxilc.SQPILC(prob, model, step_size=1.0, feasible_start=False,
+                               **({} if jacobian is None else {"jacobian": jacobian}))
         result = jaxilc.run(policy, model, current, iterations)
         u = jnp.asarray(result.u[-1])
         solved = bool(jnp.all(result.status == jaxilc.Status.SOLVED))

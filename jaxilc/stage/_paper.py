@@ -37,7 +37,7 @@ class Settings(NamedTuple):
     seed: int = 0
     scale: float = TARGET_SCALE  #: the letter's size, relative to 9 x 15 mm (:func:`jaxilc.stage.letter_r`)
     rounding: float = TARGET_ROUNDING  #: the letter's corner rounding, samples
-    max_active: int | None = None  #: slots of the active-set QP solver (None: its default, max(128, n/4)); raise it for letters whose QPs have more active rows
+    max_active: int | None = None  #: slots of the hot-started active-set solve (None: its default, max(128, n/4), a QP with more active rows going to the interior-point path; a number: a QP with more is rejected)
     width: int | None = None  #: members of each study run at once (:func:`jaxilc.study`'s ``width``; None: all); 1 pays where the QPs have hundreds of active rows
 
 
@@ -178,7 +178,7 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
     say("initial inputs: constant velocity, time-optimal (LM), refined (NL1) ...")
     inits = {kind: stage.initial_input(kind, **letter) for kind in stage.INITIAL_INPUTS}
     K, R = settings.iterations, settings.realizations
-    solver = jaxilc.QPSolver("active_set", max_active=settings.max_active)
+    solver = jaxilc.QPSolver("auto", max_active=settings.max_active)
 
     # every LM study sweeps the whole grid of exponents, so that all three share one
     # compilation (LM's QPs cost little); the comparison studies keep the row of c, and the
@@ -191,7 +191,8 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
         t0 = time.perf_counter()
         cs = grid_c if name == "LM" else (settings.c,)
         policy = jaxilc.SQPILC(problem, models[name], step_size=jaxilc.power_decay(settings.eta0, settings.c),
-                               jacobian=jacobians[name], constant_jacobian=name == "LM", solver=solver)
+                               jacobian=jacobians[name], constant_jacobian=name == "LM", solver=solver,
+                               feasible_start=False)  # the paper's protocol: each start applied as it is
         res = jaxilc.study(policy, truth, inits[kind], iterations=K, realizations=R, noise_std=settings.noise_std,
                            seed=settings.seed, over=(lambda p: p.step_size.c, np.asarray(cs)),
                            width=settings.width)

@@ -1,0 +1,220 @@
+"""SQP-ILC's cost in every regime: full and small steps, both starts, one run and a batch,
+short and long trials; beside DAQP kept, ProxSuite dense and CasADi + OSQP on the same QPs.
+
+Run: ``pip install -e ".[bench]" && python benchmarks/regimes.py [--quick] [--write docs/benchmarks.md]``
+
+Everything is measured in this run, on whatever device JAX has (``JAX_PLATFORMS=cuda`` on a
+GPU machine: jaxilc's default path has no host callback). Each timing: warm-up first,
+compiled, median of ``--repeats``. With ``--write`` the tables replace the part of the page
+between its ``<!-- regimes:begin -->`` and ``<!-- regimes:end -->`` markers, stamped with
+the command, the machine and the date.
+
+1. The letter (``stage.problem()``, N = 314, NL2 as the machine, LM's kept constant
+   Jacobian and NL1's changing one), η0 = 1 and 0.3 (c = 0.5, 5 µm noise), both starts: the
+   median over the first 10 iterations of ``policy.step`` under the defaults, the path it
+   took, rejected steps, and the same QPs solved by DAQP kept (set up once, then
+   ``update``, hot start), ProxSuite dense and CasADi + OSQP (the first 3 QPs), with the
+   relative error of Δu against Clarabel at 1e-12.
+2. Batches: a vmapped batch of 16 LM runs (10 iterations) against 16 sequential runs, at
+   η0 = 1 and 0.3; the rms curve of a 20-iteration η0 = 1 run against the ProxSuite path.
+3. Long trials: a rounded square traced at one speed (binding a/j limits), the demo's
+   servo as the machine, its nonlinear model (changing Jacobian) and its linearisation
+   (constant), N = 314, 628, 2000 (and 5000 without ``--quick``), 2 axes, η0 = 1: seconds per
+   iteration and the growth exponent in N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import re
+import statistics
+import sys
+import time
+
+import jax
+import numpy as np
+from bench_qp import (
+    KeptDAQP,
+    along_a_run,
+    casadi_osqp,
+    clarabel,
+    median_time,
+    proxsuite_dense,
+    rounded_square,
+)
+
+import jaxilc
+from jaxilc import stage
+from jaxilc.demo import servo_plant
+
+NOISE = stage.FULL.noise_std
+TARGETS = {"lm_full": 0.060, "lm_small": 0.005, "nl1": 0.025}  # the issue's targets, s (on its machine)
+
+
+def step_times(policy, plant, u0, count, repeats):
+    """(times of policy.step, statuses, paths, QPs with their Δu) over the first ``count`` iterations."""
+    pairs = along_a_run(policy, plant, u0, count, noise=NOISE)
+    out = []
+    for state, y in pairs:
+        t = median_time(lambda s=state, y=y: policy.step(s, y), repeats)
+        _, info = policy.step(state, y)
+        qp, _ = policy.build_subproblem(state, y)
+        out.append((t, int(info.status), int(info.qp_path), jaxilc.QP(*(np.array(a) for a in qp)),
+                    np.asarray(info.du).ravel(), state, y))
+    return out
+
+
+def letter(args, lines, verdicts):
+    prob = stage.problem()
+    nl2, lm, nl1 = stage.load_model("nl2"), stage.load_model("lm"), stage.load_model("nl1")
+    # the case study's protocol: each start applied as it is (the constant-velocity one
+    # breaks the limits at the corners), as `jaxilc reproduce` does
+    models = {"LM": (lm, {"jacobian": stage.load_jacobian("lm"), "constant_jacobian": True, "feasible_start": False}),
+              "NL1": (nl1, {"jacobian": stage.load_jacobian("nl1"), "feasible_start": False})}
+    lines += [("| workload | jaxilc median (min–max) ms | path | rejected | DAQP kept | ProxSuite dense | "
+               "CasADi+OSQP (3 QPs) | jaxilc / DAQP | max err jaxilc | max err DAQP |"),
+              "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
+    K = 3 if args.quick else 10
+    for eta0 in (1.0, 0.3):
+        for start in ("constant_velocity", "time_optimal"):
+            u0 = stage.initial_input(start)
+            for name, (model, kw) in models.items():
+                if name == "NL1" and start == "time_optimal" and args.quick:
+                    continue
+                policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(eta0, 0.5), **kw)
+                rows = step_times(policy, nl2, u0, K, args.repeats)
+                t = [r[0] for r in rows]
+                daqp, prox, cas, err, err_d = KeptDAQP(), [], [], [], []
+                t_daqp = []
+                for i, (_, status, _, qp, du, state, y) in enumerate(rows):
+                    ref = clarabel(qp)
+                    td, xd = daqp(qp, args.repeats, name != "LM")
+                    t_daqp.append(td)
+                    if i < (1 if args.quick else 3):
+                        prox.append(proxsuite_dense(qp, 1)[0])
+                        if not args.skip_casadi:
+                            cas.append(casadi_osqp(policy, state, y, 1)[0])
+                    if ref is not None and status == 0:
+                        err.append(np.abs(du - ref).max() / np.abs(ref).max())
+                        err_d.append(np.abs(xd - ref).max() / np.abs(ref).max())
+                med = statistics.median
+                paths = sorted({jaxilc.Path(r[2]).name.lower() for r in rows})
+                rejected = sum(r[1] != 0 for r in rows)
+                label = f"{name}, η0 = {eta0:g}, {start.replace('_', ' ')}"
+                lines.append(
+                    f"| {label} | **{1e3 * med(t):.1f}** ({1e3 * min(t):.1f}–{1e3 * max(t):.1f}) | "
+                    f"{', '.join(paths)} | {rejected} of {len(rows)} | {1e3 * med(t_daqp):.1f} | "
+                    f"{1e3 * med(prox):.0f} | " + (f"{1e3 * med(cas):.0f}" if cas else "–") +
+                    f" | {med(t) / med(t_daqp):.2f} | " + (f"{max(err):.1e}" if err else "–") + " | "
+                    + (f"{max(err_d):.1e}" if err_d else "–") + " |")
+                print(lines[-1], flush=True)
+                key = "lm_full" if (name == "LM" and eta0 == 1.0) else "lm_small" if name == "LM" else "nl1"
+                verdicts.append((label, med(t), TARGETS[key], rejected, med(t_daqp)))
+
+
+def batches(args, lines):
+    prob = stage.problem()
+    nl2, lm = stage.load_model("nl2"), stage.load_model("lm")
+    u0 = stage.initial_input("constant_velocity")
+    keys = jax.random.split(jax.random.key(0), 16)
+    lines += ["", ("| batch (LM, constant velocity, 10 iterations) | 16 sequential runs s | one vmapped batch of 16 s | "
+                   "speed-up | rejected steps |"), "|---|---:|---:|---:|---:|"]
+    for eta0 in (1.0, 0.3):
+        policy = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(eta0, 0.5),
+                               jacobian=stage.load_jacobian("lm"), constant_jacobian=True, feasible_start=False)
+        one = jax.jit(lambda k, p=policy: jaxilc.run(p, nl2, u0, 10, key=k, noise_std=NOISE).status)
+        batch = jax.jit(jax.vmap(lambda k, p=policy: jaxilc.run(p, nl2, u0, 10, key=k, noise_std=NOISE).status))
+        reps = 1 if args.quick else 3
+        t_seq = median_time(lambda one=one: [one(k) for k in keys], reps)
+        t_batch = median_time(lambda batch=batch: batch(keys), reps)
+        rejected = int(jaxilc.Status.rejected(batch(keys)).sum())
+        lines.append(f"| η0 = {eta0:g} | {t_seq:.2f} | {t_batch:.2f} | **{t_seq / t_batch:.2f}×** | {rejected} of 160 |")
+        print(lines[-1], flush=True)
+    policy = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(1.0, 0.5), jacobian=stage.load_jacobian("lm"),
+                           constant_jacobian=True, feasible_start=False)
+    ref = jaxilc.SQPILC(prob, lm, step_size=jaxilc.power_decay(1.0, 0.5), jacobian=stage.load_jacobian("lm"),
+                        constant_jacobian=True, solver="proxsuite", feasible_start=False)
+    K = 5 if args.quick else 20
+    curves = [np.asarray(jaxilc.run(p, nl2, u0, K, key=keys[0], noise_std=NOISE).rms) for p in (policy, ref)]
+    diff = np.max(np.abs(curves[0] - curves[1]) / curves[1])
+    lines += ["", (f"The rms curve of a {K}-iteration LM run at η0 = 1 (constant velocity) against the same run on "
+              f"the ProxSuite path: largest relative difference **{diff:.1e}** (rms {1e6 * curves[0][0]:.1f} → "
+              f"{1e6 * curves[0][-1]:.1f} µm).")]
+    print(lines[-1], flush=True)
+
+
+def long_trials(args, lines):
+    plant = servo_plant(stage.DT)
+    models = {"changing Jacobian": (servo_plant(stage.DT, friction=0.3, coupling=0.01), False),
+              "constant Jacobian": (servo_plant(stage.DT, friction=0.0, coupling=0.01), True)}
+    sizes = args.sizes or ((314, 628, 2000) + (() if args.quick else (5000,)))
+    lines += ["", "| long trials (square, servo, η0 = 1) | N | s per iteration | path | rejected |",
+              "|---|---:|---:|---|---:|"]
+    seconds = {}
+    for N in sizes:
+        target = rounded_square(N)
+        sq = jaxilc.TrackingProblem(target, stage.DT, Qa=1e6, Ra=1e-4, v_max=2.0, a_max=5.0, j_max=3000.0,
+                                    workspace=(-0.01, 0.01))
+        for name, (model, constant) in models.items():
+            policy = jaxilc.SQPILC(sq, model, step_size=jaxilc.power_decay(1.0, 0.5), constant_jacobian=constant)
+            count = 2 if N >= 2000 else 4
+            t0 = time.perf_counter()
+            rows = step_times(policy, plant, target, count, 1)
+            t = statistics.median([r[0] for r in rows[1:]] or [rows[0][0]])
+            seconds[name, N] = t
+            paths = sorted({jaxilc.Path(r[2]).name.lower() for r in rows})
+            lines.append(f"| {name} | {N} | {t:.3f} | {', '.join(paths)} | {sum(r[1] != 0 for r in rows)} of {len(rows)} |")
+            print(lines[-1], f"({time.perf_counter() - t0:.0f} s with compiles)", flush=True)
+    for name in models:
+        Ns = [N for N in sizes if (name, N) in seconds]
+        slope = np.polyfit(np.log(Ns), np.log([seconds[name, N] for N in Ns]), 1)[0]
+        lines.append(f"\nGrowth with N ({name}): time ∝ N^{slope:.2f} over N = {Ns[0]}…{Ns[-1]}.")
+        print(lines[-1], flush=True)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--quick", action="store_true", help="3 iterations, no N = 5000, no NL1 time-optimal")
+    parser.add_argument("--skip-casadi", action="store_true")
+    parser.add_argument("--sizes", type=int, nargs="+", help="long-trial lengths N (default 314 628 2000 5000)")
+    parser.add_argument("--skip", nargs="*", default=[], choices=("letter", "batches", "long"))
+    parser.add_argument("--write", metavar="PAGE", help="put the tables into PAGE between its markers")
+    args = parser.parse_args()
+    cpu = platform.processor() or platform.machine()
+    device = jax.devices()[0]
+    stamp = (f"`python benchmarks/{' '.join([os.path.basename(sys.argv[0])] + sys.argv[1:])}`, "
+             f"{datetime.date.today().isoformat()}, jaxilc {jaxilc.__version__}, jax {jax.__version__}, "
+             f"{device.platform} ({device.device_kind}), {os.cpu_count()} cores ({cpu}), median of {args.repeats}")
+    print(stamp, flush=True)
+    lines, verdicts = [f"Measured by {stamp}.", ""], []
+    if "letter" not in args.skip:
+        letter(args, lines, verdicts)
+    if "batches" not in args.skip:
+        batches(args, lines)
+    if "long" not in args.skip:
+        long_trials(args, lines)
+    if verdicts:
+        lines += ["", ("| target (the issue's, set on a faster machine) | measured here | jaxilc / DAQP kept | "
+                       "no rejected step |"), "|---|---:|---:|---|"]
+        for label, t, target, rejected, t_daqp in verdicts:
+            lines.append(f"| {label}: ≤ {1e3 * target:g} ms | {1e3 * t:.1f} ms | {t / t_daqp:.2f} | "
+                         f"{'yes' if rejected == 0 else 'no'} |")
+    text = "\n".join(lines)
+    if args.write:
+        with open(args.write) as f:
+            page = f.read()
+        new = re.sub(r"(<!-- regimes:begin -->\n).*?(\n<!-- regimes:end -->)",
+                     lambda m: m.group(1) + text + m.group(2), page, flags=re.DOTALL)
+        if new == page and "<!-- regimes:begin -->" not in page:
+            raise SystemExit(f"{args.write} has no <!-- regimes:begin --> / <!-- regimes:end --> markers")
+        with open(args.write, "w") as f:
+            f.write(new)
+        print(f"wrote the tables into {args.write}")
+
+
+if __name__ == "__main__":
+    main()
