@@ -11,7 +11,7 @@ the command, the machine and the date.
 
 1. The letter (``stage.problem()``, N = 314, NL2 as the machine, LM's kept constant
    Jacobian and NL1's changing one), η0 = 1 and 0.3 (c = 0.5, 5 µm noise), both starts: the
-   median over the first 10 iterations of ``policy.step`` under the defaults, the path it
+   median over the first ``--iterations`` (10) iterations of ``policy.step`` under the defaults, the path it
    took, rejected steps, and the same QPs solved by DAQP kept (set up once, then
    ``update``, hot start), ProxSuite dense and CasADi + OSQP (the first 3 QPs), with the
    relative error of Δu against Clarabel at 1e-12.
@@ -37,7 +37,6 @@ import time
 import jax
 import numpy as np
 from bench_qp import (
-    KeptDAQP,
     along_a_run,
     casadi_osqp,
     clarabel,
@@ -52,6 +51,31 @@ from jaxilc.demo import servo_plant
 
 NOISE = stage.FULL.noise_std
 TARGETS = {"lm_full": 0.060, "lm_small": 0.005, "nl1": 0.025}  # the issue's targets, s (on its machine)
+
+
+class KeptDAQP:
+    """DAQP kept as a model: set up on the first QP, then ``update`` and one solve a QP,
+    hot-started from the last QP's working set (as a run would use it). Timed once: a
+    repeat would start from this QP's own answer."""
+
+    def __init__(self):
+        self.model = None
+
+    def __call__(self, qp, new_matrices):
+        import daqp
+
+        P, q, _, _, C, l, u, _, _ = qp
+        lo, hi = np.maximum(l, -1e30), np.minimum(u, 1e30)
+        if self.model is None:
+            self.model = daqp.Model()
+            self.model.setup(P, q, C, hi, lo, np.zeros(len(lo), dtype=np.int32))
+        t0 = time.perf_counter()
+        if new_matrices:
+            self.model.update(H=P, f=q, A=C, bupper=hi, blower=lo)
+        else:
+            self.model.update(f=q, bupper=hi, blower=lo)
+        x = self.model.solve()[0]
+        return time.perf_counter() - t0, np.asarray(x)
 
 
 def step_times(policy, plant, u0, count, repeats):
@@ -77,12 +101,12 @@ def letter(args, lines, verdicts):
     lines += [("| workload | jaxilc median (min–max) ms | path | rejected | DAQP kept | ProxSuite dense | "
                "CasADi+OSQP (3 QPs) | jaxilc / DAQP | max err jaxilc | max err DAQP |"),
               "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
-    K = 3 if args.quick else 10
+    K = 3 if args.quick else args.iterations
     for eta0 in (1.0, 0.3):
         for start in ("constant_velocity", "time_optimal"):
             u0 = stage.initial_input(start)
             for name, (model, kw) in models.items():
-                if name == "NL1" and start == "time_optimal" and args.quick:
+                if name == "NL1" and start == "time_optimal" and (args.quick or args.nl1_once):
                     continue
                 policy = jaxilc.SQPILC(prob, model, step_size=jaxilc.power_decay(eta0, 0.5), **kw)
                 rows = step_times(policy, nl2, u0, K, args.repeats)
@@ -91,7 +115,7 @@ def letter(args, lines, verdicts):
                 t_daqp = []
                 for i, (_, status, _, qp, du, state, y) in enumerate(rows):
                     ref = clarabel(qp)
-                    td, xd = daqp(qp, args.repeats, name != "LM")
+                    td, xd = daqp(qp, name != "LM")
                     t_daqp.append(td)
                     if i < (1 if args.quick else 3):
                         prox.append(proxsuite_dense(qp, 1)[0])
@@ -127,7 +151,7 @@ def batches(args, lines):
                                jacobian=stage.load_jacobian("lm"), constant_jacobian=True, feasible_start=False)
         one = jax.jit(lambda k, p=policy: jaxilc.run(p, nl2, u0, 10, key=k, noise_std=NOISE).status)
         batch = jax.jit(jax.vmap(lambda k, p=policy: jaxilc.run(p, nl2, u0, 10, key=k, noise_std=NOISE).status))
-        reps = 1 if args.quick else 3
+        reps = 1 if args.quick else min(3, args.repeats)
         t_seq = median_time(lambda one=one: [one(k) for k in keys], reps)
         t_batch = median_time(lambda batch=batch: batch(keys), reps)
         rejected = int(jaxilc.Status.rejected(batch(keys)).sum())
@@ -180,6 +204,8 @@ def main():
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--quick", action="store_true", help="3 iterations, no N = 5000, no NL1 time-optimal")
     parser.add_argument("--skip-casadi", action="store_true")
+    parser.add_argument("--iterations", type=int, default=10, help="letter iterations timed (default 10)")
+    parser.add_argument("--nl1-once", action="store_true", help="NL1 from the constant-velocity start only")
     parser.add_argument("--sizes", type=int, nargs="+", help="long-trial lengths N (default 314 628 2000 5000)")
     parser.add_argument("--skip", nargs="*", default=[], choices=("letter", "batches", "long"))
     parser.add_argument("--write", metavar="PAGE", help="put the tables into PAGE between its markers")
