@@ -72,7 +72,9 @@ def policies(problem, model, G):
     rho, heuristic, design = heuristic_design(problem, G)
     probe = 0.02 * float(jnp.max(jnp.abs(problem.target)))
     return {
-        "SQP-ILC (c = 0.5)": jaxilc.SQPILC(problem, model, jacobian=G, step_size=jaxilc.power_decay(1.0, 0.5)),
+        # every law from the same start, applied as given (SQP-ILC's default would project it)
+        "SQP-ILC (c = 0.5)": jaxilc.SQPILC(problem, model, jacobian=G, step_size=jaxilc.power_decay(1.0, 0.5),
+                                           feasible_start=False),
         "norm-optimal (s = 1e-2 λmax)": jaxilc.NormOptimalILC(problem, model, input_change_weight=1e-2 * lam,
                                                               jacobian=G),
         "gradient (β = 1/λmax)": jaxilc.GradientILC(problem, model, gain=1.0 / lam, jacobian=G),
