@@ -74,6 +74,40 @@ def where_needed(f):
     return lambda pred, state, *extra: g(pred, state, extra)
 
 
+def each_where_needed(f):
+    """:func:`where_needed`, but under ``vmap`` the members that need ``f`` run it one
+    after another (:func:`jax.lax.map` of a ``cond``), unbatched: for a rare, heavy ``f``
+    whose batched form would cost more to trace and compile than it saves."""
+
+    def plain(pred, state, extra):
+        return jax.lax.cond(pred, lambda s, e: f(s, *e), lambda s, e: s, state, extra)
+
+    g = custom_vmap(plain)
+
+    @g.def_vmap
+    def _rule(axis_size, in_batched, pred, state, extra):
+        batched_pred, batched_state, batched_extra = in_batched
+
+        def grow(a, b):
+            return a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
+
+        pred = grow(pred, batched_pred)
+        state = jax.tree.map(grow, state, batched_state)
+        flat, tree = jax.tree.flatten(extra)
+        flags = jax.tree.leaves(batched_extra)
+
+        def member(args):
+            p, s, b = args
+            it = iter(b)
+            e = tree.unflatten([next(it) if fl else a for a, fl in zip(flat, flags)])
+            return g(p, s, e)
+
+        out = jax.lax.map(member, (pred, state, [a for a, fl in zip(flat, flags) if fl]))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return lambda pred, state, *extra: g(pred, state, extra)
+
+
 @one_at_a_time
 def cholesky(A: jax.Array) -> jax.Array:
     """Lower Cholesky factor :math:`L L^\\top = A` (NaN where ``A`` is not ≻ 0)."""

@@ -525,7 +525,9 @@ def project_onto_limits(problem: TrackingProblem, u: jax.Array) -> jax.Array:
     qp = QP(jnp.eye(n, dtype=u.dtype), jnp.zeros(n, u.dtype), jnp.zeros((0, n), u.dtype), jnp.zeros(0, u.dtype),
             G, lo, hi, -free, free)
     bands = Bands(tuple(order for order, _ in problem.limits()), u.shape[1], problem.dt)
-    sol, status, _, _, _ = solve_qp_from(qp, QPSolver("auto"), bands=bands)
+    # one active-set loop with a slot for every row (the projection runs once a run: the
+    # hot path's two loops and interior-point start would cost more to compile than they save)
+    sol, status, _, _, _ = solve_qp_from(qp, QPSolver("active_set", max_active=n), bands=bands)
     return u + jnp.where(status == Status.SOLVED, sol.x.reshape(u.shape), 0.0)
 
 

@@ -1,7 +1,7 @@
 r"""Batched Monte Carlo studies: many noise realizations × values of any policy parameter.
 
 A study runs :func:`jaxilc.run` for every pair (swept value, realization ``r``) as one
-``jax.vmap`` over keys and one over the values, of a single jitted run. Every value sees
+``jax.vmap`` over the pairs, of a single jitted run. Every value sees
 the same noise realizations (common random numbers), so differences between values are not
 noise between draws.
 """
@@ -76,7 +76,7 @@ def study(
         policy = SQPILC(problem, model, step_size=power_decay(1.0, 0.5))
         res = study(policy, plant, u0, iterations=20, over=(lambda p: p.step_size.c, cs))
 
-    The study is one jitted, doubly vmapped run: a new policy, problem or set of values of
+    The study is one jitted run, vmapped over its ``P·R`` members: a new policy, problem or set of values of
     the same shapes and structure reuses its compilation.
 
     ``width`` (default: every member at once) runs the ``P·R`` members in chunks of
@@ -152,28 +152,13 @@ def mark_leaves(policy: Policy, where, several: bool, n: int, value=True, other=
 
 @eqx.filter_jit
 def _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width):
-    if width is not None:
-        return _chunked(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width)
-
-    def over_keys(policy):
-        def one(key):
-            return run_loop(policy, plant, u0, iterations, key, noise_std, noisy)
-
-        return jax.vmap(one)(keys)
-
-    if mask is None:
-        return jax.tree.map(lambda x: x[None], over_keys(policy))
-    axes = jax.tree.map(lambda m: 0 if m else None, mask)
-    return eqx.filter_vmap(over_keys, in_axes=(axes,))(policy)
-
-
-def _chunked(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width):
-    """The study's ``P·R`` members in chunks of ``width`` (see :func:`study`), with
-    the leading axes ``(P, R)`` of the doubly vmapped study."""
+    """The study's ``P·R`` members as one flat batch (one ``vmap`` level, not one over the
+    values and one over the keys: a nested ``vmap`` traces and compiles the solver's
+    batching rules once per level), ``width`` at a time; leading axes ``(P, R)``."""
     swept, rest = (None, policy) if mask is None else eqx.partition(policy, mask)
     P = 1 if mask is None else jax.tree.leaves(swept)[0].shape[0]
     R = keys.shape[0]
-    B = min(width, P * R)
+    B = P * R if width is None else min(width, P * R)
     chunks = -(-P * R // B)
     member = jnp.minimum(jnp.arange(chunks * B), P * R - 1).reshape(chunks, B)  # padded with the last one
     members = (jax.tree.map(lambda x: x[member // R], swept), keys[member % R])
@@ -182,10 +167,13 @@ def _chunked(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width)
         values, key = args
         return run_loop(eqx.combine(values, rest), plant, u0, iterations, key, noise_std, noisy)
 
-    def chunk(_, args):
+    def chunk(args):
         if B == 1:  # unbatched: no vmap of size one, whose batching rules differ
-            return None, jax.tree.map(lambda x: x[None], one(jax.tree.map(lambda x: x[0], args)))
-        return None, jax.vmap(one)(args)
+            return jax.tree.map(lambda x: x[None], one(jax.tree.map(lambda x: x[0], args)))
+        return jax.vmap(one)(args)
 
-    _, out = jax.lax.scan(chunk, None, members)
+    if chunks == 1:
+        out = jax.tree.map(lambda x: x[None], chunk(jax.tree.map(lambda x: x[0], members)))
+    else:
+        _, out = jax.lax.scan(lambda _, args: (None, chunk(args)), None, members)
     return jax.tree.map(lambda x: x.reshape(chunks * B, *x.shape[2:])[: P * R].reshape(P, R, *x.shape[2:]), out)

@@ -41,6 +41,28 @@ def test_vmap_equals_a_loop():
     np.testing.assert_allclose(nested[1], L, rtol=1e-14)
 
 
+def test_where_needed_runs_f_only_for_the_members_that_need_it():
+    calls = []
+
+    def f(state, scale):
+        jax.debug.callback(lambda: calls.append(1))
+        return state * scale
+
+    pred = jnp.array([True, False, True])
+    state = jnp.arange(3.0) + 1.0
+    for form in (_linalg.where_needed, _linalg.each_where_needed):
+        g = form(f)
+        np.testing.assert_array_equal(jax.vmap(g, in_axes=(0, 0, None))(pred, state, 10.0), [10.0, 2.0, 30.0])
+        np.testing.assert_array_equal(jax.vmap(g)(pred, state, jnp.array([2.0, 3.0, 4.0])), [2.0, 2.0, 12.0])
+        nested = jax.vmap(jax.vmap(g, in_axes=(0, 0, None)), in_axes=(0, 0, None))(
+            jnp.stack([pred, ~pred]), jnp.stack([state, state]), 10.0)
+        np.testing.assert_array_equal(nested, [[10.0, 2.0, 30.0], [1.0, 20.0, 3.0]])
+        calls.clear()
+        jax.block_until_ready(jax.vmap(g, in_axes=(0, 0, None))(jnp.zeros(3, bool), state, 10.0))
+        assert not calls  # no member needs it: f does not run
+        assert float(g(True, 2.0, 3.0)) == 6.0 and float(g(False, 2.0, 3.0)) == 2.0
+
+
 def test_eigh_derivatives_match_finite_differences():
     A, _ = spd_batch(count=1, n=4, seed=3)
     A = A[0]

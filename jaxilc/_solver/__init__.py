@@ -239,15 +239,18 @@ def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, sta
         sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
         return sol, code, iters, working_set, jnp.zeros((), jnp.int32)
     if cfg.backend == "interior_point":
-        first, budget = jnp.zeros((), bool), 1
-    elif cfg.backend == "auto":
-        first, budget = active & (moved <= switch), min(int(cfg.max_iter), 2 * switch)
+        k = slots(n, n_eq + m + n, cfg.max_active)
+        empty = empty_working_set(k, None if kept.gram is not None else n, qp.q.dtype)
+        working_set = empty if start is None else start
+        x, z, code, iters = jnp.zeros_like(qp.q), jnp.zeros_like(warm_z), jnp.int32(_active_set.SOLVED), jnp.int32(0)
+        handed = active
     else:
-        first, budget = active, int(cfg.max_iter)
-    x, z, code, iters, working_set = solve(qp, warm_z, kept, first, start=start, max_iter=budget,
-                                           max_active=cfg.max_active)
-    handed = active & (~first | ((code == _active_set.SLOTS) & (cfg.max_active is None))
-                       | ((code == _active_set.MAX_ITER) & (budget < cfg.max_iter)))
+        first, budget = ((active & (moved <= switch), min(int(cfg.max_iter), 2 * switch)) if cfg.backend == "auto"
+                         else (active, int(cfg.max_iter)))
+        x, z, code, iters, working_set = solve(qp, warm_z, kept, first, start=start, max_iter=budget,
+                                               max_active=cfg.max_active)
+        handed = active & (~first | ((code == _active_set.SLOTS) & (cfg.max_active is None))
+                           | ((code == _active_set.MAX_ITER) & (budget < cfg.max_iter)))
 
     def interior(state, qp, kept):
         *_, ws = state
@@ -256,7 +259,7 @@ def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, sta
                                         max_active=every_row)
         return x, z, code, taken + iters, _fit(full, ws)
 
-    x, z, code, iters, working_set = _linalg.where_needed(interior)(
+    x, z, code, iters, working_set = _linalg.each_where_needed(interior)(
         handed, (x, z, code, iters, working_set), qp, kept)
     sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
     return sol, code, iters, working_set, handed.astype(jnp.int32) * Path.INTERIOR_POINT
