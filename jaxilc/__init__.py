@@ -15,6 +15,7 @@ from jaxilc._classic import ModelFreeState as ModelFreeState
 from jaxilc._classic import NormOptimalILC as NormOptimalILC
 from jaxilc._classic import frequency_condition as frequency_condition
 from jaxilc._classic import lifted_convergence as lifted_convergence
+from jaxilc._classic import lifted_gain as lifted_gain
 from jaxilc._persist import SavedState as SavedState
 from jaxilc._persist import load_state as load_state
 from jaxilc._persist import save_state as save_state

@@ -106,7 +106,9 @@ class GradientILC(_ModelLaw):
     Args:
         problem: the :class:`TrackingProblem` (target and ``Qa``; limits are not enforced).
         model: ``u (N, m_u) -> y (N, m)``, the source of :math:`F^\top v`.
-        gain: :math:`\beta > 0` (a leaf: sweep it with :func:`jaxilc.study`).
+        gain: :math:`\beta > 0` (a leaf: sweep it with :func:`jaxilc.study`), in the units
+            of :math:`1/\lambda_{max}(F^\top Q F)`: ``alpha / lifted_gain(problem, model, u0)``
+            with :math:`0 < \alpha < 2` (:func:`lifted_gain`).
         jacobian: ``None`` (default: :math:`F^\top v` as one reverse-mode product through
             the model, no matrix), a function ``u -> F`` or an ``(N·m, N·m_u)`` array.
         tol: :func:`jaxilc.run` freezes once ``||Δu|| < tol``.
@@ -149,7 +151,9 @@ class NormOptimalILC(_ModelLaw):
     Args:
         problem: the :class:`TrackingProblem` (target and ``Qa``; limits are not enforced).
         model: ``u (N, m_u) -> y (N, m)``.
-        input_change_weight: :math:`s > 0` (a leaf).
+        input_change_weight: :math:`s > 0` (a leaf), in the units of
+            :math:`\lambda_{max}(F^\top Q F)`: ``sigma * lifted_gain(problem, model, u0)``
+            (:func:`lifted_gain` says what ``sigma`` does).
         input_weight: :math:`r \ge 0` (a leaf; default 0).
         jacobian: ``"fwd"`` (default), ``"rev"``, a function ``u -> F`` or an array.
         tol: :func:`jaxilc.run` freezes once ``||Δu|| < tol``.
@@ -307,6 +311,29 @@ def lifted_convergence(policy: Policy, G, u=None) -> Convergence:
 
     T = jax.jacfwd(next_input)(u.ravel())
     return Convergence(T, jnp.max(jnp.abs(jnp.linalg.eigvals(T))), jnp.linalg.norm(T, 2))
+
+
+def lifted_gain(problem: TrackingProblem, model: Plant, u, *, jacobian="fwd") -> jax.Array:
+    r""":math:`\lambda_{max}(F^\top Q F)`, :math:`F = F(u)` the model's lifted Jacobian at
+    ``u`` and :math:`Q = I_N \otimes Q_a`: the squared gain of the weighted model, the scale
+    that a classic law's gain or weight is relative to.
+
+    - :class:`GradientILC`: ``gain = alpha / lifted_gain(...)``; on an LTI plant with
+      :math:`F = G` the error decreases monotonically for :math:`0 < \alpha < 2` and grows
+      for :math:`\alpha > 2`.
+    - :class:`NormOptimalILC`: ``input_change_weight = sigma * lifted_gain(...)``; each
+      singular direction of the error shrinks by :math:`1/(1 + \lambda_i/s)` a trial,
+      the strongest by :math:`1/(1 + 1/\sigma)`; a small :math:`\sigma` trusts the model
+      down to directions of relative gain :math:`\sigma`, where a wrong model drives the
+      input (``1e-2`` relative is a bold start, ``1`` a cautious one).
+
+    ``jacobian``: as the laws take it (``"fwd"``, ``"rev"``, a function ``u -> F`` or an
+    array). Forms ``F`` and the ``(N·m_u)²`` matrix :math:`F^\top Q F`."""
+    u = GradientILC(problem, model, gain=1.0).check_input(u, "u")  # checks problem, model and u
+    F = jacobian_at(model, check_jacobian(jacobian, problem), u)
+    Qa = problem.Qa
+    QF = (Qa @ F.reshape(problem.n_samples, Qa.shape[0], -1)).reshape(F.shape)
+    return jnp.linalg.eigvalsh(0.5 * (F.T @ QF + QF.T @ F))[-1]
 
 
 class ModelFreeState(NamedTuple):

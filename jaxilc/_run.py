@@ -8,6 +8,7 @@ compose with :func:`run`.
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from typing import NamedTuple
 
@@ -53,6 +54,7 @@ def run(
     *,
     key: jax.Array | None = None,
     noise_std=0.0,
+    progress: bool = False,
 ) -> ILCResult:
     """Run ``iterations`` steps of ``policy`` against ``plant`` (compiled once per structure
     and shapes: a policy or problem with new numbers reuses the compilation).
@@ -64,15 +66,47 @@ def run(
         iterations: number of policy steps ``K`` (a Python int; shapes depend on it).
         key: PRNG key for the measurement noise; required when ``noise_std`` may be > 0.
         noise_std: standard deviation of the additive white measurement noise.
+        progress: show a progress bar of the trials on stderr while the run computes (its
+            first update comes after the compilation).
     """
     u0, noise_std, noisy = check_run(policy, plant, u0, iterations, noise_std)
     if key is None:
         if noisy:
             raise ValueError("key is required when noise_std is not zero")
         key = jax.random.key(0)
-    result = _run_jit(policy, plant, u0, iterations, key, noise_std, noisy)
+    with progress_bar(progress, iterations, "run"):
+        result = jax.block_until_ready(_run_jit(policy, plant, u0, iterations, key, noise_std, noisy, progress))
     warn_rejected(result.status, "run")
     return result
+
+
+class _Bar:
+    """The progress bar that the running :func:`run` or :func:`study` ticks from inside its
+    trace (one at a time: a new one replaces it)."""
+
+    current = None
+
+
+def _tick(_):
+    if _Bar.current is not None:
+        _Bar.current.update(1)
+
+
+@contextlib.contextmanager
+def progress_bar(enabled: bool, total: int, what: str):
+    """While it is open, every policy step of a ``run_loop(..., progress=True)`` ticks a
+    ``tqdm`` bar of ``total`` steps (nothing when not ``enabled``)."""
+    if not enabled:
+        yield
+        return
+    import tqdm
+
+    with tqdm.tqdm(total=total, desc=what, unit="trial") as bar:
+        _Bar.current = bar
+        try:
+            yield
+        finally:
+            _Bar.current = None
 
 
 class RejectedStepsWarning(UserWarning):
@@ -113,7 +147,8 @@ def check_run(policy, plant, u0, iterations, noise_std):
     return u0, noise_std, noisy
 
 
-def run_loop(policy: Policy, plant: Plant, u0, iterations: int, key, noise_std, noisy: bool) -> ILCResult:
+def run_loop(policy: Policy, plant: Plant, u0, iterations: int, key, noise_std, noisy: bool,
+             progress: bool = False) -> ILCResult:
     """:func:`run` without its checks (traceable; ``noisy`` is static)."""
     keys = jax.random.split(key, iterations + 1)
     problem = policy.problem
@@ -137,6 +172,8 @@ def run_loop(policy: Policy, plant: Plant, u0, iterations: int, key, noise_std, 
         state = jax.tree.map(pick, state, new)
         info = jax.tree.map(pick, frozen, info)
         done = done | ((info.status == Status.SOLVED) & (info.step_norm < policy.tol))
+        if progress:  # one tick a step and member (a debug callback is called per member under vmap)
+            jax.debug.callback(_tick, info.step_norm)
         y_next, rms = experiment(policy.input(state), k)
         outputs = (policy.input(state), y_next, state.p, rms, info.step_norm, info.eta, info.status,
                    info.qp_iterations, info.qp_path)

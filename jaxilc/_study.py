@@ -17,7 +17,7 @@ import numpy as np
 
 from jaxilc._checks import as_array, check_int
 from jaxilc._policy import Plant, Policy
-from jaxilc._run import ILCResult, check_run, run_loop, warn_rejected
+from jaxilc._run import ILCResult, check_run, progress_bar, run_loop, warn_rejected
 
 NOISE_STD = 1e-6
 """Default measurement noise, m: white, per sample and axis. A precision stage's linear
@@ -63,6 +63,7 @@ def study(
     noise_std=NOISE_STD,
     seed: int = 0,
     width: int | None = None,
+    progress: bool = False,
 ) -> StudyResult:
     r""":func:`jaxilc.run` of ``policy`` on ``plant`` for ``realizations`` noise draws (from
     ``seed``) and, with ``over = (where, values)``, for every value of a policy parameter:
@@ -87,6 +88,9 @@ def study(
     ``P·R`` the last chunk is filled with copies of the last member, whose work is
     discarded. Results agree with the batched study's up to rounding (XLA rounds a program
     differently for different batch widths, as in :func:`jaxilc.sweep`).
+
+    ``progress``: show a bar of the ``P·R·iterations`` member-trials on stderr while the
+    study computes (its first update comes after the compilation).
     """
     check_int(realizations, "realizations")
     if width is not None:
@@ -96,7 +100,11 @@ def study(
     if over is not None:
         policy, mask, values = _sweep(policy, over)
     keys = jax.random.split(jax.random.key(seed), realizations)
-    result = _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width)
+    members = realizations * (1 if values is None else len(jax.tree.leaves(values)[0]))
+    members = -(-members // width) * width if width is not None and width < members else members  # padded chunks
+    with progress_bar(progress, members * iterations, "study"):
+        result = jax.block_until_ready(
+            _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width, progress))
     result = jax.tree_util.tree_map(np.asarray, result)
     warn_rejected(result.status, "study")
     return StudyResult(values, result, summarize(result.rms))
@@ -151,7 +159,7 @@ def mark_leaves(policy: Policy, where, several: bool, n: int, value=True, other=
 
 
 @eqx.filter_jit
-def _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width):
+def _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width, progress):
     """The study's ``P·R`` members as one flat batch (one ``vmap`` level, not one over the
     values and one over the keys: a nested ``vmap`` traces and compiles the solver's
     batching rules once per level), ``width`` at a time; leading axes ``(P, R)``."""
@@ -165,7 +173,7 @@ def _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, widt
 
     def one(args):
         values, key = args
-        return run_loop(eqx.combine(values, rest), plant, u0, iterations, key, noise_std, noisy)
+        return run_loop(eqx.combine(values, rest), plant, u0, iterations, key, noise_std, noisy, progress)
 
     def chunk(args):
         if B == 1:  # unbatched: no vmap of size one, whose batching rules differ

@@ -28,6 +28,16 @@ def test_norm_optimal_step_is_the_least_squares_minimiser(nonlinear_system):
     assert info.status == jaxilc.Status.SOLVED and float(jnp.max(jnp.abs(info.dp))) == 0.0
 
 
+def test_lifted_gain_is_the_top_eigenvalue_of_the_weighted_model_and_names_its_input(nonlinear_system):
+    problem, _, model = nonlinear_system
+    u = 0.5 * problem.target
+    F = np.asarray(jaxilc.model_jacobian(model, u))
+    Q = np.kron(np.eye(problem.n_samples), np.asarray(problem.Qa))
+    np.testing.assert_allclose(jaxilc.lifted_gain(problem, model, u), np.linalg.eigvalsh(F.T @ Q @ F).max(), rtol=1e-10)
+    with pytest.raises(ValueError, match="u has .* pass u.T"):
+        jaxilc.lifted_gain(problem, model, u.T)
+
+
 def test_norm_optimal_error_recursion_and_monotone_decrease(linear_system):
     problem, plant, G, _ = linear_system
     weights = np.array([1e5, 4e5])  # a contraction of a few per trial: small s lands at round-off at once
@@ -47,7 +57,11 @@ def test_gradient_ilc_converges_below_two_over_lambda_max_and_diverges_above(lin
     problem, plant, G, _ = linear_system
     Q = float(problem.Qa[0, 0])
     lam = np.linalg.eigvalsh(Q * G.T @ G).max()
-    betas = np.array([0.5, 1.9, 2.1]) / lam
+    # the relative gain alpha = beta * lifted_gain: monotone below 2, growing above
+    scale = jaxilc.lifted_gain(problem, plant, problem.target)
+    np.testing.assert_allclose(scale, lam, rtol=1e-10)
+    np.testing.assert_allclose(jaxilc.lifted_gain(problem, plant, problem.target, jacobian=G), lam, rtol=1e-12)
+    betas = np.array([0.5, 1.9, 2.1]) / float(scale)
     policy = jaxilc.GradientILC(problem, plant, gain=betas[0])
     res = jaxilc.study(policy, plant, problem.target, iterations=60, realizations=1, noise_std=0.0,
                        over=(lambda p: p.gain, betas))

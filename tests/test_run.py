@@ -181,3 +181,18 @@ def test_nested_vmap_over_keys_and_c(nonlinear_system):
     rms = grid(keys, cs)
     assert rms.shape == (2, 2, K + 1)
     np.testing.assert_allclose(rms[1, 0], _run_noisy(problem, plant, model, keys[0], c=0.8).rms, rtol=1e-7)
+
+
+def test_progress_bars_count_every_step_of_a_run_and_a_study(linear_system, capsys):
+    problem, plant, G, _ = linear_system
+    policy = jaxilc.SQPILC(problem, plant, jacobian=G, feasible_start=False)
+    quiet = jaxilc.run(policy, plant, problem.target, 3)
+    shown = jaxilc.run(policy, plant, problem.target, 3, progress=True)
+    np.testing.assert_array_equal(shown.u, quiet.u)
+    over = (lambda p: p.step_size.c, np.array([0.5, 1.0]))
+    jaxilc.study(policy, plant, problem.target, iterations=3, realizations=2, over=over, progress=True)
+    jaxilc.study(policy, plant, problem.target, iterations=3, realizations=2, over=over, width=3, progress=True)
+    err = capsys.readouterr().err
+    # 3 steps; 2 values x 2 realizations x 3 steps; the same in chunks of 3 members (6 with the padding)
+    assert "run: 100%" in err and "3/3" in err and "12/12" in err and "18/18" in err
+    assert "13/12" not in err

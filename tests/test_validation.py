@@ -148,3 +148,12 @@ def test_shape_errors_say_what_was_expected_and_the_likely_fix(problem):
         policy.init(TARGET.T, TARGET)
     with pytest.raises(ValueError, match=r"state must be the policy's state.*policy\.init\(u0, y0\)"):
         policy.step(None, TARGET)
+
+
+def test_the_core_imports_no_flax():
+    # docs/index.md: a lean install of the core needs no Flax
+    import subprocess
+    import sys
+
+    code = "import sys, jaxilc; sys.exit('flax' in sys.modules or 'orbax' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
