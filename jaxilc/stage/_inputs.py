@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -75,7 +76,9 @@ def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_I
                                       workspace=(path - tube, path + tube))
         policy = jaxilc.SQPILC(prob, model, step_size=1.0, feasible_start=False,
                                **({} if jacobian is None else {"jacobian": jacobian}))
-        result = jaxilc.run(policy, model, current, iterations)
+        with warnings.catch_warnings():  # a rejected step ends the continuation here, below
+            warnings.simplefilter("ignore", jaxilc.RejectedStepsWarning)
+            result = jaxilc.run(policy, model, current, iterations)
         u = jnp.asarray(result.u[-1])
         solved = bool(jnp.all(result.status == jaxilc.Status.SOLVED))
         if not (solved and float(prob.constraint_violation(u)) <= 1e-9):
