@@ -185,11 +185,11 @@ def test_nested_vmap_over_keys_and_c(nonlinear_system):
 
 def test_progress_bars_count_every_step_of_a_run_and_a_study(linear_system, capsys):
     problem, plant, G, _ = linear_system
-    policy = jaxilc.SQPILC(problem, plant, jacobian=G, feasible_start=False)
+    policy = jaxilc.GradientILC(problem, plant, gain=1e-7, jacobian=G)  # the bar is the loop's, whatever the policy
     quiet = jaxilc.run(policy, plant, problem.target, 3)
     shown = jaxilc.run(policy, plant, problem.target, 3, progress=True)
     np.testing.assert_array_equal(shown.u, quiet.u)
-    over = (lambda p: p.step_size.c, np.array([0.5, 1.0]))
+    over = (lambda p: p.gain, np.array([1e-7, 2e-7]))
     jaxilc.study(policy, plant, problem.target, iterations=3, realizations=2, over=over, progress=True)
     jaxilc.study(policy, plant, problem.target, iterations=3, realizations=2, over=over, width=3, progress=True)
     err = capsys.readouterr().err
