@@ -83,8 +83,8 @@ def study(
     ``width`` (default: every member at once) runs the ``P·R`` members in chunks of
     that many, one chunk after another (a ``lax.scan`` over ``vmap``\ ped chunks; ``1``: one
     member at a time, unbatched), to bound the memory a large study holds at once. A
-    batch's active-set loops run until its slowest member is done; the interior-point path
-    takes the same iterations for every member (docs/engine.md). Where ``width`` does not divide
+    batch's hot-started active-set loops run until its slowest member is done; the
+    interior-point path runs member by member for the members that need it (docs/engine.md). Where ``width`` does not divide
     ``P·R`` the last chunk is filled with copies of the last member, whose work is
     discarded. Results agree with the batched study's up to rounding (XLA rounds a program
     differently for different batch widths, as in :func:`jaxilc.sweep`).

@@ -13,8 +13,9 @@ iteration solves the Newton system
     w_i = z_i^+/s_i^+ + z_i^-/s_i^-,
 
 whose matrix is :math:`P` plus a banded matrix (the rows are differences), factored once
-by Cholesky and used for both the predictor and the corrector. Every member of a batch
-does the same work: a fixed number of iterations (fewer where all members have converged).
+by Cholesky and used for both the predictor and the corrector, for a fixed number of
+iterations (fewer once the gap is closed). :func:`jaxilc.solve_qp` runs it, under
+``vmap``, member by member for the members that need it.
 
 It does not return a solution: it returns the rows it found active (:math:`z_i > s_i`) with
 their multipliers, from which :func:`jaxilc._solver._active_set.solve` starts and which it
