@@ -224,7 +224,7 @@ def main():
     if "long" not in args.skip:
         long_trials(args, lines)
     if verdicts:
-        lines += ["", ("| target (the issue's, set on a faster machine) | measured here | jaxilc / DAQP kept | "
+        lines += ["", ("| target (the issue's, set on its own machine) | measured here | jaxilc / DAQP kept | "
                        "no rejected step |"), "|---|---:|---:|---|"]
         for label, t, target, rejected, t_daqp in verdicts:
             lines.append(f"| {label}: ≤ {1e3 * target:g} ms | {1e3 * t:.1f} ms | {t / t_daqp:.2f} | "
