@@ -40,12 +40,16 @@ def one_at_a_time(f):
     return g
 
 
-def where_needed(f):
+def where_needed(f, *, one_by_one: bool = False):
     """``g(pred, state, *extra)`` = ``f(state, *extra)`` where ``pred`` holds, else ``state``
     (``f`` returns ``state``'s structure), and ``f`` runs only where it is needed: a
     ``lax.cond`` for one problem; under ``vmap`` (nested too) one ``cond`` on whether *any*
     member needs it, the members that do not need it keeping their values. (``vmap`` of a
-    ``cond`` with a batched predicate runs both branches for every member.)"""
+    ``cond`` with a batched predicate runs both branches for every member.)
+
+    ``one_by_one``: under ``vmap`` the members that need ``f`` run it one after another,
+    unbatched (a :func:`jax.lax.map` of the ``cond``): for a rare, heavy ``f`` whose batched
+    form would cost more to trace and compile than it saves."""
 
     def plain(pred, state, extra):
         return jax.lax.cond(pred, lambda s, e: f(s, *e), lambda s, e: s, state, extra)
@@ -61,48 +65,25 @@ def where_needed(f):
 
         pred = grow(pred, batched_pred)
         state = jax.tree.map(grow, state, batched_state)
-        axes = jax.tree.map(lambda b: 0 if b else None, batched_extra)
+        if one_by_one:
+            flat, tree = jax.tree.flatten(extra)
+            flags = jax.tree.leaves(batched_extra)
 
-        def taken(state, pred, extra):
-            new = jax.vmap(lambda s, e: f(s, *e), in_axes=(0, axes))(state, extra)
-            return jax.tree.map(
-                lambda a, b: jnp.where(pred.reshape(-1, *(1,) * (a.ndim - 1)), a, b), new, state)
+            def member(args):
+                p, s, batched = args
+                it = iter(batched)
+                return g(p, s, tree.unflatten([next(it) if b else a for a, b in zip(flat, flags)]))
 
-        out = where_needed(taken)(jnp.any(pred), state, pred, extra)
-        return out, jax.tree.map(lambda _: True, out)
+            out = jax.lax.map(member, (pred, state, [a for a, b in zip(flat, flags) if b]))
+        else:
+            axes = jax.tree.map(lambda b: 0 if b else None, batched_extra)
 
-    return lambda pred, state, *extra: g(pred, state, extra)
+            def taken(state, pred, extra):
+                new = jax.vmap(lambda s, e: f(s, *e), in_axes=(0, axes))(state, extra)
+                return jax.tree.map(
+                    lambda a, b: jnp.where(pred.reshape(-1, *(1,) * (a.ndim - 1)), a, b), new, state)
 
-
-def each_where_needed(f):
-    """:func:`where_needed`, but under ``vmap`` the members that need ``f`` run it one
-    after another (:func:`jax.lax.map` of a ``cond``), unbatched: for a rare, heavy ``f``
-    whose batched form would cost more to trace and compile than it saves."""
-
-    def plain(pred, state, extra):
-        return jax.lax.cond(pred, lambda s, e: f(s, *e), lambda s, e: s, state, extra)
-
-    g = custom_vmap(plain)
-
-    @g.def_vmap
-    def _rule(axis_size, in_batched, pred, state, extra):
-        batched_pred, batched_state, batched_extra = in_batched
-
-        def grow(a, b):
-            return a if b else jnp.broadcast_to(a, (axis_size, *jnp.shape(a)))
-
-        pred = grow(pred, batched_pred)
-        state = jax.tree.map(grow, state, batched_state)
-        flat, tree = jax.tree.flatten(extra)
-        flags = jax.tree.leaves(batched_extra)
-
-        def member(args):
-            p, s, b = args
-            it = iter(b)
-            e = tree.unflatten([next(it) if fl else a for a, fl in zip(flat, flags)])
-            return g(p, s, e)
-
-        out = jax.lax.map(member, (pred, state, [a for a, fl in zip(flat, flags) if fl]))
+            out = where_needed(taken)(jnp.any(pred), state, pred, extra)
         return out, jax.tree.map(lambda _: True, out)
 
     return lambda pred, state, *extra: g(pred, state, extra)

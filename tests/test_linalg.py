@@ -50,8 +50,8 @@ def test_where_needed_runs_f_only_for_the_members_that_need_it():
 
     pred = jnp.array([True, False, True])
     state = jnp.arange(3.0) + 1.0
-    for form in (_linalg.where_needed, _linalg.each_where_needed):
-        g = form(f)
+    for one_by_one in (False, True):
+        g = _linalg.where_needed(f, one_by_one=one_by_one)
         np.testing.assert_array_equal(jax.vmap(g, in_axes=(0, 0, None))(pred, state, 10.0), [10.0, 2.0, 30.0])
         np.testing.assert_array_equal(jax.vmap(g)(pred, state, jnp.array([2.0, 3.0, 4.0])), [2.0, 2.0, 12.0])
         nested = jax.vmap(jax.vmap(g, in_axes=(0, 0, None)), in_axes=(0, 0, None))(

@@ -259,7 +259,7 @@ def _xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, sta
                                         max_active=every_row)
         return x, z, code, taken + iters, _fit(full, ws)
 
-    x, z, code, iters, working_set = _linalg.each_where_needed(interior)(
+    x, z, code, iters, working_set = _linalg.where_needed(interior, one_by_one=True)(
         handed, (x, z, code, iters, working_set), qp, kept)
     sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
     return sol, code, iters, working_set, handed.astype(jnp.int32) * Path.INTERIOR_POINT
