@@ -77,16 +77,16 @@ def study(
         policy = SQPILC(problem, model, step_size=power_decay(1.0, 0.5))
         res = study(policy, plant, u0, iterations=20, over=(lambda p: p.step_size.c, cs))
 
-    The study is one jitted run, vmapped over its ``P·R`` members: a new policy, problem or set of values of
-    the same shapes and structure reuses its compilation.
+    The study is one jitted run, vmapped over its ``P·R`` members: a new policy, problem
+    or set of values of the same shapes and structure reuses its compilation.
 
     ``width`` (default: every member at once) runs the ``P·R`` members in chunks of
     that many, one chunk after another (a ``lax.scan`` over ``vmap``\ ped chunks; ``1``: one
     member at a time, unbatched), to bound the memory a large study holds at once. A
     batch's hot-started active-set loops run until its slowest member is done; the
-    interior-point path runs member by member for the members that need it (docs/engine.md). Where ``width`` does not divide
-    ``P·R`` the last chunk is filled with copies of the last member, whose work is
-    discarded. Results agree with the batched study's up to rounding (XLA rounds a program
+    interior-point path runs member by member for the members that need it
+    (docs/engine.md). Where ``width`` does not divide ``P·R`` the last chunk is filled with
+    copies of the last member, whose work is discarded. Results agree with the batched study's up to rounding (XLA rounds a program
     differently for different batch widths, as in :func:`jaxilc.sweep`).
 
     ``progress``: show a bar of the ``P·R·iterations`` member-trials on stderr while the
@@ -101,8 +101,8 @@ def study(
         policy, mask, values = _sweep(policy, over)
     keys = jax.random.split(jax.random.key(seed), realizations)
     members = realizations * (1 if values is None else len(jax.tree.leaves(values)[0]))
-    members = -(-members // width) * width if width is not None and width < members else members  # padded chunks
-    with progress_bar(progress, members * iterations, "study"):
+    chunk = members if width is None else min(width, members)
+    with progress_bar(progress, -(-members // chunk) * chunk * iterations, "study"):  # padded chunks count
         result = jax.block_until_ready(
             _study_jit(policy, mask, plant, u0, iterations, keys, noise_std, noisy, width, progress))
     result = jax.tree_util.tree_map(np.asarray, result)
