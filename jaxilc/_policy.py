@@ -463,7 +463,8 @@ class SQPILC(Policy):
 
     def _bands(self, m_u: int) -> Bands:
         """The condensed QP's leading rows: the v/a/j difference operators."""
-        return Bands(tuple(order for order, _ in self.problem.limits()), m_u, self.problem.dt, self._n_extra)
+        return Bands(tuple(order for order, _ in self.problem.limits()), m_u, self.problem.dt,
+                     step_scale=self._n_extra > 0)
 
     def step(self, state: ILCState, y) -> tuple[ILCState, StepInfo]:
         """One SQP-ILC update from measurement ``y`` of ``input(state)`` (jitted)."""

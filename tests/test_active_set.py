@@ -228,40 +228,63 @@ def test_converged_members_of_a_batch_spend_no_qp_iterations(linear_system):
     assert np.all(iters[frozen] == 0)
 
 
-def test_rows_as_basis_atoms_and_the_gram_matrix():
-    """Every row of [A; C; I] (equalities, banded v/a/j rows, dense rows, box) rebuilt from
-    its atoms of the basis [I; A; C_dense], and the kept Gram matrix is B H Bᵀ; solves with
-    and without it agree."""
+@pytest.mark.parametrize("step_scale", [False, True])
+def test_rows_as_basis_atoms_and_the_gram_matrix(step_scale):
+    """Every row of [A; C; I] (equalities, banded v/a/j rows, dense rows, box; with a step
+    scale t: the trust rows e_b + c e_t and the vertex rows g_j ± c e_t) rebuilt from its
+    atoms of the basis [I; A; C_dense] equals the row itself, products with the rows equal
+    [A; C; I] x, the kept Gram matrix is B H Bᵀ, and solves with and without the structure
+    agree."""
     from jaxilc._problem import difference_matrix
     from jaxilc._solver._active_set import _Rows
 
     N, m_u, dt = 12, 2, 0.1
-    n = N * m_u
+    n_u = N * m_u
+    n = n_u + step_scale
     rng = np.random.default_rng(0)
     G = np.concatenate([np.kron(difference_matrix(N, k, dt), np.eye(m_u)) for k in (1, 2, 3)])
-    D = rng.standard_normal((5, n))
+    D = rng.standard_normal((5, n_u))
+    if step_scale:
+        c = rng.uniform(0.5, 2.0, size=(2 * n_u + 10, 1)) * np.repeat([-1.0, 1.0, 1.0, -1.0], [n_u, n_u, 5, 5])[:, None]
+        shared = np.concatenate([np.eye(n_u), np.eye(n_u), D, D])
+        C = np.block([[G, np.zeros((G.shape[0], 1))], [shared, c]])
+        basis = np.concatenate([np.eye(n), rng.standard_normal((2, n)), np.pad(D, ((0, 0), (0, 1)))])
+    else:
+        C = np.concatenate([G, D])
+        basis = np.concatenate([np.eye(n), rng.standard_normal((2, n)), D])
+    A = basis[n : n + 2]
     M = rng.standard_normal((n, n))
-    m = G.shape[0] + 5
+    m = C.shape[0]
+    bound = np.where(np.arange(m) < G.shape[0], 0.5, 0.05)  # rows after the banded ones bind too
     qp = jaxilc.QP(P=jnp.asarray(M @ M.T + np.eye(n)), q=jnp.asarray(10 * rng.standard_normal(n)),
-                   A=jnp.asarray(rng.standard_normal((2, n))), b=jnp.asarray(rng.standard_normal(2)),
-                   C=jnp.asarray(np.concatenate([G, D])), l=-jnp.full(m, 0.5), u=jnp.full(m, 0.5),
+                   A=jnp.asarray(A), b=jnp.asarray(A @ (0.01 * rng.standard_normal(n))),  # 0.01 x feasible
+                   C=jnp.asarray(C), l=-jnp.asarray(bound), u=jnp.asarray(bound),
                    lb=-jnp.full(n, 0.3), ub=jnp.full(n, 0.3))
-    bands = Bands((1, 2, 3), m_u, dt)
+    bands = Bands((1, 2, 3), m_u, dt, step_scale=step_scale)
     kept = setup(qp, bands, gram=True)
     rows = _Rows(qp.A, qp.C, kept.dense, bands)
     idx = jnp.arange(2 + m + n)
+    every = np.concatenate([A, C, np.eye(n)])
+    np.testing.assert_allclose(rows.gather(idx), every, rtol=0, atol=1e-15)
     cols, coefs = rows.atoms(idx)
-    basis = np.concatenate([np.eye(n), np.asarray(qp.A), D])
     rebuilt = np.einsum("ku,kun->kn", np.asarray(coefs), basis[np.asarray(cols)])
     np.testing.assert_array_equal(rebuilt, np.asarray(rows.gather(idx)))
+    x = rng.standard_normal(n)
+    np.testing.assert_allclose(rows.matvec(jnp.asarray(x)), every @ x, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(kept.norms, np.linalg.norm(every, axis=1), rtol=1e-14)
     np.testing.assert_allclose(kept.gram, basis @ np.asarray(kept.H) @ basis.T, rtol=1e-12, atol=1e-12)
-    plain, _, _ = jaxilc.solve_qp(qp, "active_set", bands=bands)
+    plain, status, _ = jaxilc.solve_qp(qp, "active_set", bands=bands)
+    dense, _, _ = jaxilc.solve_qp(qp, "active_set")
+    reference, _, _ = jaxilc.solve_qp(qp, "proxsuite")
+    assert int(status) == 0
+    np.testing.assert_allclose(plain.x, dense.x, rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(plain.x, reference.x, rtol=0, atol=1e-8)
     warm = plain._replace(x=jnp.zeros(n))
     for k in (None, kept):  # hot started, so the kept Gram matrix builds Y and S
         sol, status, _ = jaxilc.solve_qp(qp, "active_set", warm, kept=k, bands=bands)
         assert int(status) == 0
         np.testing.assert_allclose(sol.x, plain.x, rtol=1e-10, atol=1e-13)
-    assert np.sum(np.abs(np.asarray(plain.z)) > 0) >= 3
+    assert np.sum(np.abs(np.asarray(plain.z)[G.shape[0]:]) > 0) >= 3  # rows after the banded ones active
 
 
 def test_schur_factor_updates_equal_a_fresh_factorisation():

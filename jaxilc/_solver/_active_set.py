@@ -69,13 +69,30 @@ SOLVED, MAX_ITER, INFEASIBLE, ERROR, SLOTS = 0, 1, 2, 4, 8
 class Bands:
     r"""Declares that the leading rows of ``C`` are :math:`\mathrm{kron}(D_n, I_{m_u})/dt^n`
     for each ``n`` in ``orders`` (stacked in that order), so products with them are
-    differences; they act on the first ``n - extra`` variables (the ``extra`` last ones,
-    such as a robust step's scale, are not samples). Static (hashable)."""
+    differences. Static (hashable).
+
+    ``step_scale``: the QP has one variable after the samples, a robust step's scale
+    :math:`t` (:func:`jaxilc._robust.robust_output_rows`), and the rows after the banded ones
+    are laid out as that function builds them: :math:`2 n_u` trust rows
+    :math:`e_b + c_r e_t` (twice over the samples), then two halves of equal size whose rows
+    agree but for their coefficient on :math:`t` (a vertex's upper and lower rows,
+    :math:`g_j \pm c_r e_t`). Each such row is then a unit vector or one shared dense row,
+    plus a multiple of :math:`e_t`: the dense basis holds each :math:`g_j` once."""
 
     orders: tuple[int, ...]
     n_inputs: int
     dt: float
-    extra: int = 0
+    step_scale: bool = False
+
+    @property
+    def extra(self) -> int:
+        """Variables after the samples."""
+        return int(self.step_scale)
+
+    @property
+    def n_atoms(self) -> int:
+        """The most basis vectors a row combines (:meth:`_Rows.atoms`)."""
+        return max(max(self.orders, default=0) + 1, 1 + self.extra)
 
     def n_samples(self, n: int) -> int:
         return (n - self.extra) // self.n_inputs
@@ -89,8 +106,12 @@ class Bands:
         parts = [jnp.diff(X, n=k, axis=0).ravel() / self.dt**k for k in self.orders]
         return jnp.concatenate(parts) if parts else jnp.zeros((0,), x.dtype)
 
+    def n_trust(self, n: int) -> int:
+        """Trust rows after the banded ones (``step_scale``)."""
+        return 2 * (n - self.extra) if self.step_scale else 0
+
     def norms(self, n: int) -> np.ndarray:
-        r"""Row norms: :math:`\sqrt{\binom{2n}{n}}/dt^n` for every row of order ``n``."""
+        r"""Banded rows' norms: :math:`\sqrt{\binom{2n}{n}}/dt^n` for every row of order ``n``."""
         N = self.n_samples(n)
         parts = [
             np.full((N - k) * self.n_inputs, math.sqrt(math.comb(2 * k, k)) / self.dt**k)
@@ -102,7 +123,7 @@ class Bands:
 class Setup(NamedTuple):
     r"""What a QP's ``P`` and rows fix: the Cholesky factor ``L`` of :math:`P + \rho I` with
     ``rho`` 0 when ``P ≻ 0`` (else the proximal weight), whether it exists (``ok``), the
-    norms of the rows ``[A; C; I]``, the dense (not banded) rows of ``C`` and, for a set-up
+    norms of the rows ``[A; C; I]``, the dense rows of the basis (:func:`_dense_basis`) and, for a set-up
     kept over many QPs (``setup(..., gram=True)``), :math:`H = (P + \rho I)^{-1}` and the
     rows' Gram matrix."""
 
@@ -164,11 +185,11 @@ def setup(qp: QP, bands: Bands | None = None, gram: bool = False) -> Setup:
     P = jax.lax.stop_gradient(qp.P)  # the solution's derivative comes from the QP's VJP
     L, ok, rho = _proximal_cholesky(P)
     n = qp.q.shape[0]
-    dense = qp.C[0 if bands is None else bands.n_rows(n):]
+    dense = _dense_basis(qp.C, bands)
     parts = [jnp.linalg.norm(qp.A, axis=1)] if qp.A.shape[0] else []
     if bands is not None:
         parts.append(jnp.asarray(bands.norms(n)))
-    parts += [jnp.linalg.norm(dense, axis=1), jnp.ones(n, P.dtype)]
+    parts += [jnp.linalg.norm(qp.C[0 if bands is None else bands.n_rows(n):], axis=1), jnp.ones(n, P.dtype)]
     norms = jnp.concatenate(parts)
     H = K = None
     if gram:
@@ -181,12 +202,24 @@ def setup(qp: QP, bands: Bands | None = None, gram: bool = False) -> Setup:
     return Setup(L, ok, rho, jnp.where(norms > 0, norms, 1.0), dense, H, K)
 
 
+def _dense_basis(C: jax.Array, bands: Bands | None) -> jax.Array:
+    """The dense rows of the basis: the rows of ``C`` after the banded ones, or with a step
+    scale (:class:`Bands`) each vertex row once, its coefficient on the scale zeroed."""
+    if bands is None:
+        return C
+    n = C.shape[1]
+    rest = C[bands.n_rows(n) + bands.n_trust(n):]
+    if not bands.step_scale:
+        return rest
+    return rest[: rest.shape[0] // 2].at[:, -1].set(0.0)
+
+
 class _Rows(NamedTuple):
     """All constraint rows of a QP, ``[A; C; I]``, with products that use their structure."""
 
     A: jax.Array
     C: jax.Array
-    dense: jax.Array  # the rows of C after the banded ones
+    dense: jax.Array  # the dense rows of the basis (see _dense_basis)
     bands: Bands | None
 
     @property
@@ -197,7 +230,11 @@ class _Rows(NamedTuple):
         parts = [self.A @ x] if self.A.shape[0] else []
         if self.bands is not None:
             parts.append(self.bands.apply(x))
-        if self.dense.shape[0]:
+        if self.bands is not None and self.bands.step_scale:
+            g = self.dense @ x
+            shared = jnp.concatenate([x[:-1], x[:-1], g, g])
+            parts.append(shared + self.C[self.bands.n_rows(x.shape[0]):, -1] * x[-1])
+        elif self.dense.shape[0]:
             parts.append(self.dense @ x)
         parts.append(x)
         return jnp.concatenate(parts)
@@ -212,7 +249,7 @@ class _Rows(NamedTuple):
         :math:`[I; A; C_{dense}]` (see :func:`setup`): ``(k, U)`` basis indices and weights."""
         n_eq, m, n = self.sizes
         orders = () if self.bands is None else self.bands.orders
-        U = max(orders, default=0) + 1
+        U = 1 if self.bands is None else self.bands.n_atoms
         t = jnp.arange(U)
         box = idx - n_eq - m
         cols = jnp.where(t[None, :] == 0, jnp.clip(box, 0, n - 1)[:, None], 0)
@@ -230,6 +267,16 @@ class _Rows(NamedTuple):
             cols = jnp.where(inside[:, None], jnp.clip(c, 0, n - 1), cols)
             coefs = jnp.where(inside[:, None], jnp.asarray(w)[None, :], coefs)
             start += size
+        if self.bands is not None and self.bands.step_scale:  # a unit or basis row, and c e_t
+            rest, n_trust = r - start, self.bands.n_trust(n)
+            trust, coupled = (rest >= 0) & (rest < n_trust), (rest >= 0) & (r < m)
+            half = max((m - start - n_trust) // 2, 1)
+            first = jnp.where(trust, rest % (n - 1), n + n_eq + (rest - n_trust) % half)
+            c = self.C[jnp.clip(r, 0, m - 1), n - 1]
+            pick = lambda a, b: jnp.where(t[None, :] == 0, a[:, None], jnp.where(t[None, :] == 1, b, 0))
+            cols = jnp.where(coupled[:, None], pick(first, n - 1), cols)
+            coefs = jnp.where(coupled[:, None], pick(jnp.ones_like(c), c[:, None]), coefs)
+            start = m
         dense = ((idx < n_eq) | ((r >= start) & (r < m)))
         basis = jnp.where(idx < n_eq, n + idx, n + n_eq + r - start)
         cols = jnp.where(dense[:, None] & (t[None, :] == 0), basis[:, None], jnp.where(dense[:, None], 0, cols))
@@ -250,11 +297,11 @@ class _Rows(NamedTuple):
         rows = jnp.zeros((idx.shape[0], n), self.C.dtype).at[
             jnp.arange(idx.shape[0])[:, None], jnp.where(unit, cols, n)].add(
             jnp.where(unit, coefs, 0.0), mode="drop")
-        basis = cols[:, 0] - n  # an equality or dense row: one atom of weight 1
+        basis = cols[:, 0] - n  # an equality or basis row: its first atom, of weight 1
         for start, block in ((0, self.A), (n_eq, self.dense)):
             if block.shape[0]:
                 inside = (basis >= start) & (basis < start + block.shape[0])
-                rows = jnp.where(inside[:, None], block[jnp.clip(basis - start, 0, block.shape[0] - 1)], rows)
+                rows = rows + jnp.where(inside[:, None], block[jnp.clip(basis - start, 0, block.shape[0] - 1)], 0.0)
         return rows
 
 
