@@ -73,8 +73,8 @@ def excursion(ys, lower, upper):
     return np.max(np.maximum(np.asarray(lower) - ys, ys - np.asarray(upper)), axis=(-2, -1))
 
 
-def step_time(policy, y, u0, repeats=10):
-    """Median seconds of ``policy.step`` along a noise-free run of the model (compiled)."""
+def step_time(policy, y, u0, repeats=20):
+    """Median seconds of ``policy.step`` over the first ``repeats`` steps of a noise-free run of the model (compiled)."""
     state = policy.init(u0, y(u0))
     jax.block_until_ready(policy.step(state, y(u0)))
     times = []
