@@ -266,3 +266,21 @@ def test_run_and_save_state_take_the_robust_policy_unchanged(tmp_path):
     other = policy(family(noise=2 * NU, remainder=1e-4, trust_region=0.004, W=0.01 * np.abs(G0)), eta0=0.8)
     with pytest.raises(ValueError, match="other parameters"):
         jaxilc.load_state(tmp_path / "s.npz", other)
+
+
+def test_the_gradient_through_a_robust_run_matches_finite_differences():
+    """What ``jaxilc.tune`` needs: d(final rms)/dη0 through three robust steps (the QP's
+    VJP over the step scale included) equals a central difference."""
+    G = jnp.asarray(G0 + 0.5 * DIRECTIONS[0])
+    machine = lambda u: (G @ u.ravel()).reshape(u.shape)
+    unc = family(remainder=1e-4, trust_region=0.004)
+
+    def final_rms(eta0):
+        result = jaxilc.run(policy(unc, eta0=eta0), machine, jnp.zeros((N, 2)), 3)
+        return result.rms[-1], result.status
+
+    (_, status), grad = jax.value_and_grad(final_rms, has_aux=True)(0.8)
+    assert np.all(np.asarray(status) == jaxilc.Status.SOLVED)
+    h = 1e-5
+    fd = (final_rms(0.8 + h)[0] - final_rms(0.8 - h)[0]) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6)
