@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxilc._checks import as_array, check_int
+from jaxilc._leaves import mark_leaves, pick_leaves
 from jaxilc._policy import Plant, Policy
 from jaxilc._run import ILCResult, check_run, progress_bar, run_loop, warn_rejected
 
@@ -110,21 +111,6 @@ def study(
     return StudyResult(values, result, summarize(result.rms))
 
 
-def pick_leaves(policy: Policy, where, name: str) -> tuple[tuple, bool]:
-    """The numeric leaves ``where(policy)`` picks, as a tuple, and whether it picked a tuple;
-    ``ValueError`` naming ``name`` otherwise."""
-    try:
-        picked = where(policy)
-    except Exception as err:
-        raise ValueError(f"{name}: where(policy) failed: {err}") from err
-    several = isinstance(picked, tuple)
-    picked = picked if several else (picked,)
-    for i, leaf in enumerate(picked):
-        if not eqx.is_array(leaf):
-            raise ValueError(f"{name}: where(policy) must pick numeric leaves, got {type(leaf).__name__} (leaf {i})")
-    return picked, several
-
-
 def _sweep(policy: Policy, over):
     """``(policy with the values in place, a bool pytree marking them, values)``."""
     if not (isinstance(over, tuple) and len(over) == 2 and callable(over[0])):
@@ -148,14 +134,6 @@ def _sweep(policy: Policy, over):
     swept = eqx.tree_at(where, policy, replace)
     mask = mark_leaves(policy, where, several, len(arrays))
     return swept, mask, (tuple(np.asarray(v) for v in arrays) if several else np.asarray(arrays[0]))
-
-
-def mark_leaves(policy: Policy, where, several: bool, n: int, value=True, other=False):
-    """``policy``'s pytree with ``other`` at every leaf and ``value`` at those ``where`` picks
-    (``value`` may be a function of the picked leaf's position ``0 … n-1``)."""
-    at = value if callable(value) else (lambda _: value)
-    marks = tuple(at(i) for i in range(n)) if several else at(0)
-    return eqx.tree_at(where, jax.tree.map(lambda _: other, policy), marks)
 
 
 @eqx.filter_jit

@@ -37,10 +37,11 @@ import numpy as np
 
 from jaxilc._checks import as_array, check_int
 from jaxilc._files import atomic_savez, atomic_write, check_writable_folder
+from jaxilc._leaves import mark_leaves, pick_leaves
 from jaxilc._persist import digest
 from jaxilc._policy import Policy
 from jaxilc._run import ILCResult, check_run, run_loop
-from jaxilc._study import NOISE_STD, RMSSummary, mark_leaves, pick_leaves, summarize
+from jaxilc._study import NOISE_STD, RMSSummary, summarize
 
 SWEEP_FORMAT = "jaxilc-sweep"
 SWEEP_VERSION = 1
@@ -598,8 +599,7 @@ def _write_summary(path: Path, manifest, result, summary: RMSSummary) -> None:
     if "status" in result:
         from jaxilc._solver import Status
 
-        ok = (result["status"] == Status.SOLVED) | (result["status"] == Status.CONVERGED)
-        failed = (~ok).any(axis=2).sum(axis=1)
+        failed = Status.rejected(result["status"]).any(axis=2).sum(axis=1)
     with atomic_write(path, "w") as f:
         writer = csv.writer(f)
         head = ["config", *manifest["keys"], "realizations", "rms_initial_mean", "rms_final_mean", "rms_final_std",

@@ -59,10 +59,14 @@ import numpy as np
 
 from jaxilc import _linalg
 from jaxilc._qp import QP
+from jaxilc._solver._status import Status
 
-# Codes returned by :func:`solve` (mapped onto ``jaxilc.Status`` by the caller); SLOTS: the
-# active set outgrew the slots (the caller hands the QP on to a solve with more of them).
-SOLVED, MAX_ITER, INFEASIBLE, ERROR, SLOTS = 0, 1, 2, 4, 8
+# Codes returned by :func:`solve`: the Status codes, and SLOTS, its own: the active set
+# outgrew the slots (the caller hands the QP on to a solve with more of them).
+SOLVED, MAX_ITER, INFEASIBLE, ERROR = (int(s) for s in (Status.SOLVED, Status.MAX_ITER, Status.PRIMAL_INFEASIBLE,
+                                                         Status.SOLVER_ERROR))
+SLOTS = 8
+assert SLOTS not in set(Status)
 
 
 @dataclasses.dataclass(frozen=True)
