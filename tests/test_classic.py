@@ -129,29 +129,6 @@ def test_q_filter_is_zero_phase_with_unit_dc_gain_and_half_power_at_its_cutoff()
     assert gain == pytest.approx(1 / np.sqrt(2), abs=0.01)
 
 
-@pytest.mark.parametrize("make", [
-    lambda p, m: jaxilc.GradientILC(p, m, gain=3e-7),  # 1 / lambda_max(F^T Q F)
-    lambda p, m: jaxilc.NormOptimalILC(p, m, input_change_weight=1e-3),
-    lambda p, m: jaxilc.HeuristicILC(p, kp=0.3, kd=0.001, lead=1, q_cutoff=20.0),
-], ids=["gradient", "norm_optimal", "heuristic"])
-def test_step_by_step_equals_run_and_a_failed_measurement_keeps_the_state(nonlinear_system, make):
-    problem, plant, model = nonlinear_system
-    policy = make(problem, model)
-    u0 = problem.target
-    res = jaxilc.run(policy, plant, u0, 3)
-    y = plant(u0)
-    state = policy.init(u0, y)
-    for k in range(3):
-        state, info = policy.step(state, y)
-        np.testing.assert_allclose(policy.input(state), res.u[k + 1], rtol=1e-10, atol=1e-15)
-        y = plant(policy.input(state))
-    assert res.rms[-1] < res.rms[0]
-    kept, info = policy.step(state, jnp.full_like(y, jnp.nan))
-    assert info.status == jaxilc.Status.BAD_MEASUREMENT
-    np.testing.assert_array_equal(kept.u, state.u)
-    np.testing.assert_array_equal(kept.p, state.p)
-
-
 @pytest.mark.parametrize("make,match", [
     (lambda p, m: jaxilc.GradientILC(p, m, gain=0.0), "gain must be positive"),
     (lambda p, m: jaxilc.GradientILC(p, m, gain=jnp.ones(2)), "gain must have ndim"),
@@ -227,19 +204,10 @@ def test_model_free_ilc_measures_the_gradient_and_equals_gradient_ilc_every_seco
     np.testing.assert_allclose(res.u[::2], grad.u, rtol=1e-8, atol=1e-12 * float(np.abs(grad.u).max()))
     np.testing.assert_allclose(res.rms[::2], grad.rms, rtol=1e-8)
     assert not np.allclose(res.u[1], res.u[0])  # the probe is an experiment of its own
-    # swept over its gain in a study, and step by step as on a machine
+    # swept over its gain in a study (step by step: tests/test_contract.py)
     swept = jaxilc.study(free, plant, problem.target, iterations=8, realizations=1, noise_std=0.0,
                          over=(lambda p: p.gain, np.array([beta, 2 * beta])))
     np.testing.assert_allclose(swept.result.u[0, 0], res.u, rtol=1e-10, atol=1e-15)
-    y = plant(problem.target)
-    state = free.init(problem.target, y)
-    for k in range(4):
-        state, _ = free.step(state, y)
-        y = plant(free.input(state))
-        np.testing.assert_allclose(free.input(state), res.u[k + 1], rtol=1e-10, atol=1e-15)
-    kept, info = free.step(state, jnp.full_like(y, jnp.nan))
-    assert info.status == jaxilc.Status.BAD_MEASUREMENT
-    np.testing.assert_array_equal(free.input(kept), free.input(state))
     with pytest.raises(ValueError, match="probe must be positive"):
         jaxilc.ModelFreeILC(problem, gain=1.0, probe=0.0)
 

@@ -52,27 +52,6 @@ def _same_bits(a, b):
         for x, y in zip(la, lb))
 
 
-@pytest.mark.parametrize("kind", ["sqp", "sqp_kept", "model_free"])
-def test_round_trip_is_bitwise(tmp_path, kind):
-    problem = _problem()
-    if kind == "sqp":
-        policy = jaxilc.SQPILC(problem, MODEL)
-    elif kind == "sqp_kept":  # a constant Jacobian: the kept QP and the working set are in the state
-        F = jaxilc.model_jacobian(MODEL, problem.target)
-        policy = jaxilc.SQPILC(problem, MODEL, jacobian=F)
-    else:
-        policy = jaxilc.ModelFreeILC(problem, gain=0.5, probe=1e-3)
-    state = _learned(policy)
-    jaxilc.save_state(tmp_path / "s.npz", policy, state, {"trial": 3, "note": "x"})
-    saved = jaxilc.load_state(tmp_path / "s.npz", policy)
-    assert saved.metadata == {"trial": 3, "note": "x"}
-    assert _same_bits(saved.state, state)
-    assert jax.tree.structure(saved.state) == jax.tree.structure(state)
-    # the loaded state steps exactly as the one kept in memory
-    y = _measure(policy.input(state), 9)
-    assert _same_bits(policy.step(saved.state, y), policy.step(state, y))
-
-
 def test_a_rebuilt_policy_reads_the_file_and_another_is_refused(tmp_path):
     policy = jaxilc.SQPILC(_problem(), MODEL, step_size=jaxilc.power_decay(1.0, 0.5))
     path = tmp_path / "s.npz"

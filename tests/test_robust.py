@@ -241,31 +241,15 @@ def test_the_scaled_robust_qp_agrees_with_proxsuite():
     np.testing.assert_allclose(ours.lam, reference.lam, rtol=0, atol=1e-5 * np.abs(reference.lam).max())
 
 
-def test_run_and_save_state_take_the_robust_policy_unchanged(tmp_path):
-    """``jaxilc.run`` equals the policy's own steps one at a time, and a robust state (kept
-    set-up, working set over the step scale) survives save_state/load_state bit for bit and
-    steps as the one in memory; a policy with another noise bound is refused the file."""
-    G = jnp.asarray(G0 + DIRECTIONS[0] - DIRECTIONS[1])  # a corner of the set
-    machine = lambda u: (G @ u.ravel()).reshape(u.shape)
-    pol = policy(family(remainder=1e-4, trust_region=0.004, W=0.01 * np.abs(G0)), eta0=0.8)
-    u0 = jnp.zeros((N, 2))
-    result = jaxilc.run(pol, machine, u0, 4)
-    state = pol.init(u0, machine(u0))
-    for k in range(4):
-        state, info = pol.step(state, machine(pol.input(state)))
-        assert int(info.status) == jaxilc.Status.SOLVED
-        np.testing.assert_allclose(pol.input(state), result.u[k + 1], rtol=0, atol=1e-12)
-    assert np.asarray(result.rms)[-1] < 0.5 * np.asarray(result.rms)[0]
-    jaxilc.save_state(tmp_path / "s.npz", pol, state)
-    saved = jaxilc.load_state(tmp_path / "s.npz", pol).state
-    for a, b in zip(jax.tree.leaves(saved), jax.tree.leaves(state), strict=True):
-        assert np.array_equal(np.asarray(a), np.asarray(b))
-    y = machine(pol.input(state))
-    for a, b in zip(jax.tree.leaves(pol.step(saved, y)), jax.tree.leaves(pol.step(state, y)), strict=True):
-        assert np.array_equal(np.asarray(a), np.asarray(b))
-    other = policy(family(noise=2 * NU, remainder=1e-4, trust_region=0.004, W=0.01 * np.abs(G0)), eta0=0.8)
+def test_a_policy_with_another_noise_bound_is_refused_the_state(tmp_path):
+    """The set is part of the policy's parameters: a state saved by one robust policy is
+    refused by one with another noise bound (the contract itself: tests/test_contract.py)."""
+    make = lambda nu: policy(family(noise=nu, remainder=1e-4, trust_region=0.004), eta0=0.8)
+    pol, u0 = make(NU), jnp.zeros((N, 2))
+    jaxilc.save_state(tmp_path / "s.npz", pol, pol.init(u0, pol.model(u0)))
+    jaxilc.load_state(tmp_path / "s.npz", make(NU))
     with pytest.raises(ValueError, match="other parameters"):
-        jaxilc.load_state(tmp_path / "s.npz", other)
+        jaxilc.load_state(tmp_path / "s.npz", make(2 * NU))
 
 
 def test_the_gradient_through_a_robust_run_matches_finite_differences():
