@@ -57,7 +57,8 @@ def _check_square(u, policy: Policy, name: str, law: str) -> jax.Array:
 
 
 class _Law(Policy):
-    """A law ``u_{k+1} = next_input(u_k, e_k)``; the guard and bookkeeping are shared."""
+    """A law ``u_{k+1} = next_input(u_k, e_k)``; the bookkeeping is shared (the guard
+    against a failed measurement is :meth:`Policy.update`'s)."""
 
     def init(self, u0, y0) -> LawState:
         """State before the first step: ``u = u0``, ``p = y0``."""
@@ -67,14 +68,11 @@ class _Law(Policy):
     def next_input(self, u: jax.Array, e: jax.Array) -> jax.Array:
         raise NotImplementedError
 
-    def update(self, state: LawState, y: jax.Array, active=True) -> tuple[LawState, StepInfo]:
-        """One step of the law (pure); a failed measurement leaves the state as it was."""
-        measured = jnp.all(jnp.isfinite(y))
-        y = jnp.where(measured, y, state.p)
-        du = jnp.where(measured, self.next_input(state.u, self.problem.target - y) - state.u, 0.0)
-        status = jnp.where(measured, jnp.int32(Status.SOLVED), jnp.int32(Status.BAD_MEASUREMENT))
-        new = LawState(state.u + du, y, state.k + measured.astype(state.k.dtype))
-        info = StepInfo(du, jnp.zeros_like(y), jnp.sqrt(jnp.sum(du**2)), jnp.ones(()), status,
+    def learn(self, state: LawState, y: jax.Array, active) -> tuple[LawState, StepInfo]:
+        """One step of the law (pure)."""
+        du = self.next_input(state.u, self.problem.target - y) - state.u
+        new = LawState(state.u + du, y, state.k + 1)
+        info = StepInfo(du, jnp.zeros_like(y), jnp.sqrt(jnp.sum(du**2)), jnp.ones(()), jnp.int32(Status.SOLVED),
                         jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
                         self.problem.limit_excess(new.u))
         return new, info
@@ -407,26 +405,24 @@ class ModelFreeILC(Policy):
         safe = jnp.where(scale > 0, scale, 1.0)
         return self.probe * v[::-1] / safe, safe
 
-    def update(self, state: ModelFreeState, y: jax.Array, active=True):
+    def learn(self, state: ModelFreeState, y: jax.Array, active):
         """The probe's measurement makes a gradient step; the trial's measurement sets the
-        next probe (pure); a failed measurement leaves the state as it was."""
-        measured = jnp.all(jnp.isfinite(y))
-        y = jnp.where(measured, y, state.p)
+        next probe (pure)."""
         gradient = (y - state.p)[::-1] * state.scale / self.probe  # J (y' - y_k) max|v| / a
-        du = jnp.where(state.probing & measured, self.gain * gradient, 0.0)
+        stepped = state.probing
+        du = jnp.where(stepped, self.gain * gradient, 0.0)
         delta, scale = self._probe_at(y)
         norm = jnp.sqrt(jnp.sum(du**2))
-        stepped = state.probing & measured
         new = ModelFreeState(
             u=state.u + du,
-            p=jnp.where(state.probing, state.p, y),
+            p=jnp.where(stepped, state.p, y),
             k=state.k + stepped.astype(state.k.dtype),
-            probing=jnp.where(measured, ~state.probing, state.probing),
-            delta=jnp.where(state.probing | ~measured, state.delta, delta),
-            scale=jnp.where(state.probing | ~measured, state.scale, scale),
+            probing=~stepped,
+            delta=jnp.where(stepped, state.delta, delta),
+            scale=jnp.where(stepped, state.scale, scale),
             last_norm=jnp.where(stepped, norm, state.last_norm),
         )
-        status = jnp.where(measured, jnp.int32(Status.SOLVED), jnp.int32(Status.BAD_MEASUREMENT))
+        status = jnp.int32(Status.SOLVED)
         # a trial's measurement is no step: report the last gradient step (tol freezes on it)
         step_norm = jnp.where(stepped, norm, state.last_norm)
         info = StepInfo(du, jnp.zeros_like(y), step_norm, jnp.ones(()), status, jnp.zeros((), jnp.int32),

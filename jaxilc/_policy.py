@@ -176,7 +176,13 @@ class Policy(eqx.Module):
     - ``init(u0, y0) -> state``: the state before the first step (``y0`` measured at ``u0``);
     - ``update(state, y, active=True) -> (state, StepInfo)``: pure; the update from the
       measurement ``y`` of ``input(state)``. Where ``active`` is False (a converged member of
-      a batch) the policy may skip its work: :func:`jaxilc.run` discards that result;
+      a batch) the policy may skip its work: :func:`jaxilc.run` discards that result. A
+      measurement with NaN or inf (a failed experiment) leaves every bit of the state as it
+      was and reports ``Status.BAD_MEASUREMENT`` with a zero step: one guard for every
+      policy, around its own ``learn`` (as ``optax.apply_if_finite`` wraps a
+      transformation);
+    - ``learn(state, y, active) -> (state, StepInfo)``: the policy's own update from a
+      finite measurement (what a new policy implements, with ``init``);
     - ``input(state)``: the input of the next experiment;
     - ``step(state, y)``: ``update``, jitted, for one experiment at a time on a machine.
 
@@ -192,8 +198,19 @@ class Policy(eqx.Module):
         """State before the first step."""
 
     @abc.abstractmethod
-    def update(self, state, y, active=True) -> tuple:
-        """``(state, StepInfo)`` after the measurement ``y`` of ``input(state)``."""
+    def learn(self, state, y: jax.Array, active) -> tuple:
+        """``(state, StepInfo)`` after the finite measurement ``y`` of ``input(state)``."""
+
+    def update(self, state, y: jax.Array, active=True) -> tuple:
+        """``(state, StepInfo)`` after the measurement ``y`` of ``input(state)`` (pure); a
+        measurement with NaN or inf leaves the state as it was (``Status.BAD_MEASUREMENT``)."""
+        measured = jnp.all(jnp.isfinite(y))
+        new, info = self.learn(state, jnp.where(measured, y, 0.0), active & measured)
+        keep = lambda a, b: jnp.where(measured, a, b)
+        return jax.tree.map(keep, new, state), info._replace(
+            du=keep(info.du, 0.0), dp=keep(info.dp, 0.0), step_norm=keep(info.step_norm, 0.0),
+            status=keep(info.status, jnp.int32(Status.BAD_MEASUREMENT)),
+            limit_excess=keep(info.limit_excess, self.problem.limit_excess(self.input(state))))
 
     def input(self, state) -> jax.Array:
         """The input to apply in the next experiment."""
@@ -548,12 +565,9 @@ class SQPILC(Policy):
             step = step_from_full(self.problem, sol, u.size)
         return step, status, iters, working_set, path
 
-    def update(self, state: ILCState, y: jax.Array, active=True) -> tuple[ILCState, StepInfo]:
-        """One SQP-ILC update (pure); a failed step leaves the state as it was."""
-        measured = jnp.all(jnp.isfinite(y))
-        y = jnp.where(measured, y, state.p)
+    def learn(self, state: ILCState, y: jax.Array, active) -> tuple[ILCState, StepInfo]:
+        """One SQP-ILC update (pure); a rejected step leaves the state as it was."""
         step, status, iters, working_set, path = self._solve_subproblem(state, y, active=active)
-        status = jnp.where(measured, status, jnp.int32(Status.BAD_MEASUREMENT))
         ok = status == Status.SOLVED
         keep = lambda a, b: jnp.where(ok, a, b)
         du, dp = keep(step.du, 0.0), keep(step.dp, 0.0)
