@@ -20,13 +20,13 @@ keep no output estimate), ``eta`` is 1 and ``qp_iterations`` 0.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from jaxilc._checks import as_array, check_int, check_nonnegative, check_positive, check_shape
+from jaxilc._checks import as_array, check_int, check_nonnegative, check_positive
 from jaxilc._policy import (
     Plant,
     Policy,
@@ -48,12 +48,6 @@ class LawState(NamedTuple):
     u: jax.Array
     p: jax.Array
     k: jax.Array
-
-
-def _check_square(u, policy: Policy, name: str, law: str) -> jax.Array:
-    u = Policy.check_input(policy, u, name)
-    check_shape(u.shape, policy.problem.target.shape, name, f"{law} (as many inputs as outputs)")
-    return u
 
 
 class _Law(Policy):
@@ -85,11 +79,6 @@ class _ModelLaw(_Law):
     """A law that learns through a model's derivatives."""
 
     model: Plant
-
-    def check_input(self, u, name: str = "u0") -> jax.Array:
-        u = super().check_input(u, name)
-        check_shape(jax.eval_shape(self.model, u).shape, self.problem.target.shape, "model output", "the target")
-        return u
 
 
 class GradientILC(_ModelLaw):
@@ -212,6 +201,7 @@ class HeuristicILC(_Law):
     kd: jax.Array
     q_cutoff: jax.Array | None
     lead: int = eqx.field(static=True)
+    square_law: ClassVar[str] = "a heuristic law"
 
     def __init__(self, problem: TrackingProblem, *, kp, kd=0.0, lead: int = 1, q_cutoff=None, tol=0.0):
         self.problem = check_problem(problem)
@@ -230,9 +220,6 @@ class HeuristicILC(_Law):
         if g.ndim and g.shape[0] != m:
             raise ValueError(f"{name} has {g.shape[0]} axes but the target has {m}")
         return g
-
-    def check_input(self, u, name: str = "u0") -> jax.Array:
-        return _check_square(u, self, name, "a heuristic law")
 
     def learning(self, e: jax.Array) -> jax.Array:
         r""":math:`\mathcal L e`, ``(N, m)``."""
@@ -376,6 +363,7 @@ class ModelFreeILC(Policy):
 
     gain: jax.Array
     probe: jax.Array
+    square_law: ClassVar[str] = "a model-free law"
 
     def __init__(self, problem: TrackingProblem, *, gain, probe, tol=0.0):
         self.problem = check_problem(problem)
@@ -384,9 +372,6 @@ class ModelFreeILC(Policy):
         self.probe = as_array(probe, "probe", ndim=0)
         check_positive(self.probe, "probe")
         self.tol = check_tol(tol)
-
-    def check_input(self, u, name: str = "u0") -> jax.Array:
-        return _check_square(u, self, name, "a model-free law")
 
     def init(self, u0, y0) -> ModelFreeState:
         """State before the first step; the first ``update``, with ``y0`` again (as for every

@@ -26,7 +26,7 @@ from __future__ import annotations
 import abc
 import warnings
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import equinox as eqx
 import jax
@@ -192,21 +192,23 @@ class Policy(eqx.Module):
 
     problem: TrackingProblem
     tol: jax.Array
+    #: a law that needs as many input axes as outputs names itself here (for the error)
+    square_law: ClassVar[str | None] = None
 
     @abc.abstractmethod
     def init(self, u0, y0):
         """State before the first step."""
 
     @abc.abstractmethod
-    def learn(self, state, y: jax.Array, active) -> tuple:
+    def learn(self, state, y: jax.Array, active) -> tuple[object, StepInfo]:
         """``(state, StepInfo)`` after the finite measurement ``y`` of ``input(state)``."""
 
-    def update(self, state, y: jax.Array, active=True) -> tuple:
+    def update(self, state, y: jax.Array, active=True) -> tuple[object, StepInfo]:
         """``(state, StepInfo)`` after the measurement ``y`` of ``input(state)`` (pure); a
         measurement with NaN or inf leaves the state as it was (``Status.BAD_MEASUREMENT``)."""
         measured = jnp.all(jnp.isfinite(y))
         new, info = self.learn(state, jnp.where(measured, y, 0.0), active & measured)
-        keep = lambda a, b: jnp.where(measured, a, b)
+        keep = lambda a, b: a if a is b else jnp.where(measured, a, b)  # a leaf passed through stays itself
         return jax.tree.map(keep, new, state), info._replace(
             du=keep(info.du, 0.0), dp=keep(info.dp, 0.0), step_norm=keep(info.step_norm, 0.0),
             status=keep(info.status, jnp.int32(Status.BAD_MEASUREMENT)),
@@ -222,7 +224,9 @@ class Policy(eqx.Module):
         return u0
 
     def check_input(self, u, name: str = "u0") -> jax.Array:
-        """``u`` as float64 after checking its shape against the problem."""
+        """``u`` as float64 after checking its shape against the problem, against the
+        policy's ``model`` where it has one, and against the outputs for a
+        :attr:`square_law`."""
         u = as_trajectory(u, name)
         N = self.problem.n_samples
         if u.shape[0] != N:
@@ -231,6 +235,11 @@ class Policy(eqx.Module):
         m_u = self.problem.n_inputs
         if m_u is not None and u.shape[1] != m_u:
             raise ValueError(f"{name} has {u.shape[1]} axes but Ra/limits are given for {m_u}")
+        if self.square_law is not None:
+            check_shape(u.shape, self.problem.target.shape, name, f"{self.square_law} (as many inputs as outputs)")
+        model = getattr(self, "model", None)
+        if model is not None:
+            check_shape(jax.eval_shape(model, u).shape, self.problem.target.shape, "model output", "the target")
         return u
 
     def check_start(self, u0, y0) -> tuple[jax.Array, jax.Array]:
@@ -240,9 +249,10 @@ class Policy(eqx.Module):
         check_shape(y0.shape, self.problem.target.shape, "y0", "the target")
         return u0, y0
 
-    def step(self, state, y):
+    def step(self, state, y) -> tuple[object, StepInfo]:
         """One update from measurement ``y`` of ``input(state)`` (jitted)."""
-        return _update_jit(self, state, self._check_measurement(y, state))
+        changed, info = _update_jit(self, state, self._check_measurement(y, state))
+        return jax.tree.map(lambda a, b: b if a is None else a, changed, state, is_leaf=lambda a: a is None), info
 
     def _check_measurement(self, y, state) -> jax.Array:
         if state is None or not hasattr(state, "u"):
@@ -255,7 +265,10 @@ class Policy(eqx.Module):
 
 @eqx.filter_jit
 def _update_jit(policy, state, y):
-    return policy.update(state, y)
+    # the leaves the update passes through (a kept QP set-up) go in but not out: returning
+    # them would copy them every step
+    new, info = policy.update(state, y)
+    return jax.tree.map(lambda a, b: None if a is b else a, new, state), info
 
 
 class SQPILC(Policy):
@@ -385,14 +398,6 @@ class SQPILC(Policy):
             uncertainty.check(problem)
         self.uncertainty = uncertainty
 
-    # -- checks ----------------------------------------------------------------------------
-    def check_input(self, u, name: str = "u0") -> jax.Array:
-        """``u`` as float64 after checking its shape against the problem and the model."""
-        u = super().check_input(u, name)
-        out = jax.eval_shape(self.model, u)
-        check_shape(out.shape, self.problem.target.shape, "model output", "the target")
-        return u
-
     def _n_rows(self, m_u: int) -> int:
         N = self.problem.n_samples
         rows = sum((N - order) * m_u for order, _ in self.problem.limits())
@@ -482,11 +487,6 @@ class SQPILC(Policy):
         """The condensed QP's leading rows: the v/a/j difference operators."""
         return Bands(tuple(order for order, _ in self.problem.limits()), m_u, self.problem.dt,
                      step_scale=self._n_extra > 0)
-
-    def step(self, state: ILCState, y) -> tuple[ILCState, StepInfo]:
-        """One SQP-ILC update from measurement ``y`` of ``input(state)`` (jitted)."""
-        new, info = _update_without_kept(self, state, self._check_measurement(y, state))
-        return new._replace(kept=state.kept), info
 
     def _hessian_u(self, u: jax.Array, lam: jax.Array) -> jax.Array:
         R, _ = self.problem.cost_hessian(u.shape[1])
@@ -608,10 +608,3 @@ def _moved_rows(before: jax.Array, after: jax.Array) -> jax.Array:
         return jnp.abs(z) > 1e-9 * jnp.max(jnp.abs(z), initial=0.0)
 
     return jnp.sum(active(before) != active(after)).astype(jnp.int32)
-
-
-@eqx.filter_jit
-def _update_without_kept(policy: SQPILC, state: ILCState, y):
-    # the kept QP data goes in but not out: returning it would copy it every step
-    new, info = policy.update(state, y)
-    return new._replace(kept=None), info

@@ -108,3 +108,14 @@ def test_the_state_round_trips_through_a_file_bit_for_bit(policy, tmp_path):
     assert jax.tree.structure(saved.state) == jax.tree.structure(state)
     y = _measure(policy.input(state), 9)  # the loaded state steps exactly as the one kept in memory
     assert _same_bits(policy.step(saved.state, y), policy.step(state, y))
+
+
+def test_what_an_update_passes_through_comes_back_uncopied():
+    """``policy.step`` returns the leaves that the update passed through (SQP-ILC's kept QP
+    set-up) as the very buffers that went in: a step does not copy them."""
+    policy = POLICIES["sqp_kept"]()
+    state = _learned(policy, 1)
+    new, _ = policy.step(state, _measure(policy.input(state), 5))
+    kept = jax.tree.leaves(state.kept)
+    assert kept and all(a is b for a, b in zip(jax.tree.leaves(new.kept), kept, strict=True))
+    assert new.u is not state.u
