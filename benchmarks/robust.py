@@ -228,7 +228,8 @@ def letter(args):
                          (starts, steps))
     rho = np.asarray(estimated.trust_region)
     scale = np.max(np.abs(np.asarray(steps)) / rho, axis=(1, 2))
-    given = jaxilc.Uncertainty(F, remainder=1.5 * np.max(np.abs(np.asarray(missed)) / scale[:, None, None],
+    moved = scale > 0  # a rejected pilot step moved nothing: no sample
+    given = jaxilc.Uncertainty(F, remainder=1.5 * np.max(np.abs(np.asarray(missed))[moved] / scale[moved, None, None],
                                                           axis=0 if per_sample else (0, 1)),
                                noise=nu, trust_region=rho)
     print(f"\nThe letter: NL2 as the machine, LM derivatives, refined start, eta0 = {args.eta0}, c = 0.5, tube "
