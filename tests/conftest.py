@@ -26,6 +26,14 @@ DT = 0.01
 N = 24
 
 
+def same_bits(a, b):
+    """Whether two pytrees have the same leaves, bit for bit (dtype, shape, values, NaN included)."""
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    return len(la) == len(lb) and all(
+        x.dtype == y.dtype and x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        for x, y in zip(la, lb))
+
+
 def circle(n=N, radius=0.01):
     t = np.arange(n) / n
     return jnp.asarray(radius * np.stack([np.sin(2 * np.pi * t), np.cos(2 * np.pi * t) - 1], 1))

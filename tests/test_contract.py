@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import DT, circle
+from conftest import DT, circle, same_bits
 
 import jaxilc
 from jaxilc.demo import servo_plant
@@ -54,13 +54,6 @@ def _learned(policy, trials=3):
     return state
 
 
-def _same_bits(a, b):
-    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    return len(la) == len(lb) and all(
-        x.dtype == y.dtype and x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
-        for x, y in zip(la, lb))
-
-
 @pytest.fixture(params=list(POLICIES), scope="module")
 def policy(request):
     return POLICIES[request.param]()
@@ -82,7 +75,7 @@ def test_a_failed_measurement_keeps_the_state_and_says_so(policy):
     state = _learned(policy)
     kept, info = policy.step(state, jnp.full(TARGET.shape, jnp.nan))
     assert int(info.status) == jaxilc.Status.BAD_MEASUREMENT
-    assert _same_bits(kept, state)
+    assert same_bits(kept, state)
     np.testing.assert_array_equal(policy.input(kept), policy.input(state))
     assert np.all(np.asarray(info.du) == 0.0)
 
@@ -90,13 +83,13 @@ def test_a_failed_measurement_keeps_the_state_and_says_so(policy):
 def test_policy_and_state_are_pytrees(policy):
     state = _learned(policy, 1)
     leaves, structure = jax.tree.flatten(state)
-    assert _same_bits(jax.tree.unflatten(structure, leaves), state)
+    assert same_bits(jax.tree.unflatten(structure, leaves), state)
     arrays, rest = eqx.partition(policy, eqx.is_array)
     rebuilt = eqx.combine(jax.tree.map(jnp.copy, arrays), rest)
     assert jax.tree.structure(rebuilt) == jax.tree.structure(policy)
-    assert _same_bits(eqx.filter(rebuilt, eqx.is_array), arrays)
+    assert same_bits(eqx.filter(rebuilt, eqx.is_array), arrays)
     y = _measure(policy.input(state), 7)
-    assert _same_bits(rebuilt.step(state, y), policy.step(state, y))
+    assert same_bits(rebuilt.step(state, y), policy.step(state, y))
 
 
 def test_the_state_round_trips_through_a_file_bit_for_bit(policy, tmp_path):
@@ -104,10 +97,10 @@ def test_the_state_round_trips_through_a_file_bit_for_bit(policy, tmp_path):
     jaxilc.save_state(tmp_path / "s.npz", policy, state, {"trial": 3, "note": "x"})
     saved = jaxilc.load_state(tmp_path / "s.npz", policy)
     assert saved.metadata == {"trial": 3, "note": "x"}
-    assert _same_bits(saved.state, state)
+    assert same_bits(saved.state, state)
     assert jax.tree.structure(saved.state) == jax.tree.structure(state)
     y = _measure(policy.input(state), 9)  # the loaded state steps exactly as the one kept in memory
-    assert _same_bits(policy.step(saved.state, y), policy.step(state, y))
+    assert same_bits(policy.step(saved.state, y), policy.step(state, y))
 
 
 def test_what_an_update_passes_through_comes_back_uncopied():

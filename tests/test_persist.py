@@ -10,11 +10,10 @@ import textwrap
 import zipfile
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import DT, N, circle
+from conftest import DT, N, circle, same_bits
 
 import jaxilc
 from jaxilc import hardware_loop
@@ -43,13 +42,6 @@ def _learned(policy, trials=3):
     for k in range(trials):
         state, _ = policy.step(state, _measure(policy.input(state), k))
     return state
-
-
-def _same_bits(a, b):
-    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
-    return len(la) == len(lb) and all(
-        x.dtype == y.dtype and x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
-        for x, y in zip(la, lb))
 
 
 def test_a_rebuilt_policy_reads_the_file_and_another_is_refused(tmp_path):
@@ -177,7 +169,7 @@ def test_loop_killed_between_measurement_and_state_resumes_bit_for_bit(tmp_path)
     for k in range(6):
         assert np.array_equal(np.load(calm / f"u_{k:04d}.npy"), np.load(killed / f"u_{k:04d}.npy")), k
     a, b = jaxilc.load_state(calm / "state.npz", policy), jaxilc.load_state(killed / "state.npz", policy)
-    assert _same_bits(a.state, b.state) and a.metadata == b.metadata
+    assert same_bits(a.state, b.state) and a.metadata == b.metadata
     assert (calm / "trials.csv").read_text() == (killed / "trials.csv").read_text()
     rows = np.genfromtxt(calm / "trials.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     assert list(rows["trial"]) == [0, 1, 2, 3, 4]
