@@ -41,8 +41,9 @@ from jaxilc._schedules import per_iteration as per_iteration
 from jaxilc._schedules import power_decay as power_decay
 from jaxilc._solver import Path as Path
 from jaxilc._solver import QPSolver as QPSolver
-from jaxilc._solver import Status as Status
+from jaxilc._solver import QPStatus as QPStatus
 from jaxilc._solver import solve_qp as solve_qp
+from jaxilc._status import Status as Status
 from jaxilc._study import NOISE_STD as NOISE_STD
 from jaxilc._study import RMSSummary as RMSSummary
 from jaxilc._study import StudyResult as StudyResult

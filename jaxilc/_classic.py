@@ -38,7 +38,7 @@ from jaxilc._policy import (
     jacobian_at,
 )
 from jaxilc._problem import TrackingProblem
-from jaxilc._solver import Status
+from jaxilc._status import Status
 
 
 class LawState(NamedTuple):

@@ -51,7 +51,6 @@ from jaxilc._solver import (
     Bands,
     QPSolver,
     Setup,
-    Status,
     WorkingSet,
     as_solver,
     empty_working_set,
@@ -59,6 +58,7 @@ from jaxilc._solver import (
     slots,
     solve_qp_from,
 )
+from jaxilc._status import Status
 
 Plant = Callable[[jax.Array], jax.Array]
 

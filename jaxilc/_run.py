@@ -19,7 +19,7 @@ import numpy as np
 
 from jaxilc._checks import as_array, check_int, check_nonnegative, is_concrete
 from jaxilc._policy import Plant, Policy, StepInfo
-from jaxilc._solver import Status
+from jaxilc._status import Status
 
 
 class ILCResult(NamedTuple):

@@ -597,7 +597,7 @@ def _assemble(out: Path) -> SweepResult:
 def _write_summary(path: Path, manifest, result, summary: RMSSummary) -> None:
     failed = None
     if "status" in result:
-        from jaxilc._solver import Status
+        from jaxilc._status import Status
 
         failed = Status.rejected(result["status"]).any(axis=2).sum(axis=1)
     with atomic_write(path, "w") as f:

@@ -44,7 +44,7 @@ from jaxilc._checks import as_array, check_int, check_nonnegative
 from jaxilc._leaves import mark_leaves, pick_leaves
 from jaxilc._policy import Plant, Policy
 from jaxilc._run import check_run, run_loop
-from jaxilc._solver import Status
+from jaxilc._status import Status
 from jaxilc._study import NOISE_STD
 
 MEASURES = ("final", "area")

@@ -26,7 +26,7 @@ import numpy as np
 from jaxilc._files import atomic_write, check_writable_folder
 from jaxilc._persist import load_state, save_state
 from jaxilc._policy import Policy
-from jaxilc._solver import Status
+from jaxilc._status import Status
 
 FORMATS = ("npy", "csv")
 STATE = "state.npz"

@@ -164,8 +164,12 @@ def test_host_backend_failure_isolated_to_its_member(monkeypatch):
 
 
 def test_every_status_has_a_message():
-    for status in jaxilc.Status:
+    for status in [*jaxilc.QPStatus, *jaxilc.Status]:
         assert isinstance(status.message, str) and len(status.message) > 10
+    for qp_status in jaxilc.QPStatus:  # a step's codes are its QP's, the loop's added on top
+        assert jaxilc.Status[qp_status.name] == qp_status
+        assert jaxilc.Status[qp_status.name].message.startswith(qp_status.message)
+    assert jaxilc.Status.SOLVER_ERROR.message.endswith("step rejected, the input is repeated")
     codes = np.array([[0, 6, 4], [5, 0, 1]])
     np.testing.assert_array_equal(jaxilc.Status.rejected(codes), [[False, False, True], [True, False, True]])
 

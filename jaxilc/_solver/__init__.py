@@ -9,7 +9,7 @@ Backends:
 - ``"proxsuite"`` (``solve_qp``'s default and the reference, :mod:`._proxsuite`) and any qpsolvers backend
   (:mod:`._qpsolvers`): on the host through ``jax.pure_callback`` with
   ``vmap_method="expand_dims"``, so a vmapped batch reaches **one** host call. A member
-  that raises or returns non-finite values fails alone (``Status.SOLVER_ERROR``).
+  that raises or returns non-finite values fails alone (``QPStatus.SOLVER_ERROR``).
 
 Every backend is differentiable through the same ``jax.custom_vjp``: the backward pass
 differentiates the KKT conditions at the solution, active set read off the multipliers,
@@ -39,9 +39,9 @@ from jaxilc._checks import check_int
 from jaxilc._qp import QP, QPSolution, ruiz_equilibrate, scale_solution, unscale_solution
 from jaxilc._solver import _active_set, _interior_point, _proxsuite, _qpsolvers
 from jaxilc._solver._active_set import Bands, Setup, WorkingSet, empty_working_set, setup, slots
-from jaxilc._solver._status import Path, Status
+from jaxilc._solver._status import Path, QPStatus
 
-__all__ = ["Bands", "Path", "QPSolver", "Setup", "Status", "WorkingSet", "as_solver", "empty_working_set",
+__all__ = ["Bands", "Path", "QPSolver", "QPStatus", "Setup", "WorkingSet", "as_solver", "empty_working_set",
            "setup", "slots", "solve_qp", "solve_qp_from"]
 
 _XLA_BACKENDS = ("auto", "active_set", "interior_point")
@@ -69,7 +69,7 @@ class QPSolver:
             1e-9 left a relative error of 3e-6 in Δu against Clarabel, 1e-12 leaves 2e-9).
             For ``"active_set"``: a row counts as violated beyond
             ``eps_abs·(‖x‖ + |bound|)`` on unit-norm rows, default 1e-11; ``eps_rel`` unused.
-        max_iter: iteration limit; reaching it is reported as ``Status.MAX_ITER``.
+        max_iter: iteration limit; reaching it is reported as ``QPStatus.MAX_ITER``.
         warm_start: start from the previous iteration's multipliers. For ``"active_set"``
             (default on) the previous active set is the starting guess, pruned to a dual
             feasible one: the answer does not depend on it. For ProxSuite (default off;
@@ -87,7 +87,7 @@ class QPSolver:
         max_active: solvers inside XLA: slots of the hot-started active-set solve (default
             ``max(128, n/4)``, at most ``n``). By default a QP with more active rows is
             solved again on the interior-point path, with a slot for every row that can
-            be active; with ``max_active`` given, it is reported as ``Status.SOLVER_ERROR``.
+            be active; with ``max_active`` given, it is reported as ``QPStatus.SOLVER_ERROR``.
         switch: ``"auto"`` only: how many rows may have entered or left the last QP's
             active set for the next QP to start on the active-set path (default
             ``max(16, n/8)``: where more move, an interior-point solve costs less than one
@@ -186,7 +186,7 @@ def _host_solve(cfg: QPSolver, qp: QP, warm: QPSolution, active):
     problems = [QP(*(a[i] for a in qps)) for i in todo]
     guesses = [QPSolution(*(a[i] for a in warms)) for i in todo]
     solve = _proxsuite.solve if cfg.backend == "proxsuite" else _qpsolvers.solve
-    results = [(QPSolution(*(np.zeros_like(a[0]) for a in warms)), Status.SOLVED, 0)] * size
+    results = [(QPSolution(*(np.zeros_like(a[0]) for a in warms)), QPStatus.SOLVED, 0)] * size
     try:
         solved = solve(problems, guesses, cfg)
     except Exception:  # noqa: BLE001  (one bad member must not kill the batch: retry alone)
@@ -195,7 +195,7 @@ def _host_solve(cfg: QPSolver, qp: QP, warm: QPSolution, active):
             try:
                 solved.extend(solve([p], [g], cfg))
             except Exception:  # noqa: BLE001
-                solved.append((_nan_like(g), Status.SOLVER_ERROR, 0))
+                solved.append((_nan_like(g), QPStatus.SOLVER_ERROR, 0))
     for i, r in zip(todo, solved):
         results[i] = r
     stacked = QPSolution(
@@ -383,7 +383,7 @@ def solve_qp(
 ):
     """Solve ``qp`` (a :class:`QP` of arrays, maybe vmapped).
 
-    Returns ``(solution, status, iterations)``: a :class:`QPSolution`, a :class:`Status`
+    Returns ``(solution, status, iterations)``: a :class:`QPSolution`, a :class:`QPStatus`
     code (int32) and the solver's iteration count. Differentiable (see module docstring);
     ``warm`` is a starting guess and carries no gradient. A failed solve is reported in
     ``status``; its solution must not be used as a step.
@@ -432,5 +432,5 @@ def _solve_jitted(cfg, bands, qp, warm, kept, active, start, moved):
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in sol]))
     status = status.astype(jnp.int32)
     ok = finite & (status != _active_set.SLOTS)  # more active rows than the slots the user gave
-    status = jnp.where(ok, status, jnp.int32(Status.SOLVER_ERROR))
+    status = jnp.where(ok, status, jnp.int32(QPStatus.SOLVER_ERROR))
     return sol, status, iters.astype(jnp.int32), working_set, path.astype(jnp.int32)

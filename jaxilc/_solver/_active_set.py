@@ -59,14 +59,14 @@ import numpy as np
 
 from jaxilc import _linalg
 from jaxilc._qp import QP
-from jaxilc._solver._status import Status
+from jaxilc._solver._status import QPStatus
 
-# Codes returned by :func:`solve`: the Status codes, and SLOTS, its own: the active set
+# Codes returned by :func:`solve`: the QPStatus codes, and SLOTS, its own: the active set
 # outgrew the slots (the caller hands the QP on to a solve with more of them).
-SOLVED, MAX_ITER, INFEASIBLE, ERROR = (int(s) for s in (Status.SOLVED, Status.MAX_ITER, Status.PRIMAL_INFEASIBLE,
-                                                         Status.SOLVER_ERROR))
+SOLVED, MAX_ITER, INFEASIBLE, ERROR = (int(s) for s in (QPStatus.SOLVED, QPStatus.MAX_ITER, QPStatus.PRIMAL_INFEASIBLE,
+                                                         QPStatus.SOLVER_ERROR))
 SLOTS = 8
-assert SLOTS not in set(Status)
+assert SLOTS not in set(QPStatus)
 
 
 @dataclasses.dataclass(frozen=True)

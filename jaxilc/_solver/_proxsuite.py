@@ -7,22 +7,22 @@ import os
 import numpy as np
 
 from jaxilc._qp import QPSolution
-from jaxilc._solver._status import Status
+from jaxilc._solver._status import QPStatus
 
 _BIG = 1e20  # what an infinite bound becomes for ProxSuite
 
 
-def _status(status) -> Status:
+def _status(status) -> QPStatus:
     import proxsuite
 
     out = proxsuite.proxqp.QPSolverOutput
     return {
-        out.PROXQP_SOLVED: Status.SOLVED,
-        out.PROXQP_MAX_ITER_REACHED: Status.MAX_ITER,
-        out.PROXQP_PRIMAL_INFEASIBLE: Status.PRIMAL_INFEASIBLE,
-        out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: Status.PRIMAL_INFEASIBLE,
-        out.PROXQP_DUAL_INFEASIBLE: Status.DUAL_INFEASIBLE,
-    }.get(status, Status.SOLVER_ERROR)
+        out.PROXQP_SOLVED: QPStatus.SOLVED,
+        out.PROXQP_MAX_ITER_REACHED: QPStatus.MAX_ITER,
+        out.PROXQP_PRIMAL_INFEASIBLE: QPStatus.PRIMAL_INFEASIBLE,
+        out.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: QPStatus.PRIMAL_INFEASIBLE,
+        out.PROXQP_DUAL_INFEASIBLE: QPStatus.DUAL_INFEASIBLE,
+    }.get(status, QPStatus.SOLVER_ERROR)
 
 
 def solve(problems, warms, cfg):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from jaxilc._qp import QPSolution
-from jaxilc._solver._status import Status
+from jaxilc._solver._status import QPStatus
 
 
 def solve(problems, warms, cfg):
@@ -34,14 +34,14 @@ def solve(problems, warms, cfg):
         )
         if not sol.found or sol.x is None:
             nan = QPSolution(*(np.full_like(a, np.nan) for a in warm))
-            out.append((nan, Status.SOLVER_ERROR, 0))
+            out.append((nan, QPStatus.SOLVER_ERROR, 0))
             continue
         z_all = np.zeros(n_in + n)
         zg = np.asarray(sol.z) if sol.z is not None else np.zeros(G.shape[0])
         z_all[up] += zg[: up.sum()]
         z_all[dn] -= zg[up.sum() :]
         y = np.asarray(sol.y) if sol.y is not None else np.zeros_like(qp.b)
-        out.append((QPSolution(np.asarray(sol.x), y, z_all[:n_in], z_all[n_in:]), Status.SOLVED, 0))
+        out.append((QPSolution(np.asarray(sol.x), y, z_all[:n_in], z_all[n_in:]), QPStatus.SOLVED, 0))
     return out
 
 
