@@ -1,11 +1,15 @@
 """jaxilc: differentiable SQP-based iterative learning control in JAX.
 
-Importing jaxilc turns on ``jax_enable_x64``: the QP solver works in float64.
+Importing jaxilc turns on ``jax_enable_x64`` for the whole process: the QP solvers work in
+float64, and every array jaxilc makes is float64. A call with it switched off again raises a
+``RuntimeError`` that says so, instead of computing in float32.
 """
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+from importlib.metadata import version as _version
 
 from jaxilc._classic import GradientILC as GradientILC
 from jaxilc._classic import HeuristicILC as HeuristicILC
@@ -59,4 +63,5 @@ from jaxilc._tune import TuneResult as TuneResult
 from jaxilc._tune import TuningObjective as TuningObjective
 from jaxilc._tune import tune as tune
 
-__version__ = "0.1.0"
+__version__ = _version("jaxilc")  # the one in pyproject.toml
+del _version

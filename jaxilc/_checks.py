@@ -28,6 +28,15 @@ def _known(arr) -> bool:
         return False
 
 
+def check_float64() -> None:
+    """``RuntimeError`` unless JAX computes in float64 (``jax_enable_x64``), which importing
+    jaxilc switches on: with it off, every array would silently become float32."""
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("jaxilc computes in float64 (its QP solvers need it), but jax_enable_x64 is off: "
+                           "importing jaxilc turns it on, and something turned it off since; call "
+                           "jax.config.update('jax_enable_x64', True)")
+
+
 def as_array(
     x, name: str, *, ndim: int | tuple[int, ...] | None = None, allow_inf: bool = False
 ) -> jax.Array:
@@ -35,6 +44,7 @@ def as_array(
 
     ``allow_inf`` admits ``±inf`` (an absent bound) but never NaN.
     """
+    check_float64()
     concrete = is_concrete(x)
     try:
         arr = np.asarray(x, dtype=np.float64) if concrete else jnp.asarray(x, dtype=jnp.float64)

@@ -165,8 +165,27 @@ def _loop(args, parser) -> None:
         print("stopped; the state is on disk: rerun to continue")
 
 
+def _compile_cache(folder: str | None) -> None:
+    """Keep XLA's compiled programs in ``folder`` (JAX's persistent compilation cache), so that
+    a second run of a command skips its compiles; ``"off"`` keeps none. Default: JAX's own
+    ``JAX_COMPILATION_CACHE_DIR`` where set, else ``~/.cache/jaxilc/xla``."""
+    import os
+    from pathlib import Path
+
+    import jax
+
+    if folder is None:
+        folder = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(Path.home() / ".cache" / "jaxilc" / "xla")
+    if folder != "off":
+        jax.config.update("jax_compilation_cache_dir", folder)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="jaxilc", description="SQP-based iterative learning control in JAX")
+    parser.add_argument("--compile-cache", metavar="DIR", default=None,
+                        help="folder where XLA keeps the programs it compiles, so that a second run skips its "
+                        "compiles (most of a --quick run's time); default $JAX_COMPILATION_CACHE_DIR, else "
+                        "~/.cache/jaxilc/xla; 'off' keeps none")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="a nonlinear 2-axis plant learning a figure-eight; prints rms per iteration")
     demo.add_argument("--iterations", type=int, default=10, help="ILC iterations (default 10)")
@@ -181,6 +200,7 @@ def main(argv: list[str] | None = None) -> None:
     _add_tune(sub)
     _add_loop(sub)
     args = parser.parse_args(argv)
+    _compile_cache(args.compile_cache)
     if args.command == "demo":
         from jaxilc import demo as demo_module
 

@@ -1,5 +1,6 @@
 """Bad input gets a ValueError that names the argument, before any tracing."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -42,6 +43,18 @@ def test_tracking_problem_rejects(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         jaxilc.TrackingProblem(args.pop("target"), args.pop("dt"), **args)
+
+
+def test_float64_switched_off_again_is_refused_by_name():
+    policy = jaxilc.SQPILC(jaxilc.TrackingProblem(TARGET, 0.1, a_max=1.0), lambda u: u, step_size=1.0)
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(RuntimeError, match="jax_enable_x64 is off"):
+            jaxilc.TrackingProblem(jnp.zeros((10, 2)), 0.01)
+        with pytest.raises(RuntimeError, match="jax_enable_x64 is off"):
+            policy.init(TARGET, TARGET)
+    finally:
+        jax.config.update("jax_enable_x64", True)
 
 
 def test_infinite_limits_and_unbounded_workspace_axes_are_allowed():
