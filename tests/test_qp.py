@@ -155,11 +155,11 @@ def test_vmapped_solve_is_one_batched_call_equal_to_single_solves(linear_system,
     problem, u, p, y, F, R = _setting(linear_system)
     qps = [jaxilc.ruiz_equilibrate(build_condensed(problem, u, p + d, y, F, R))[0] for d in (0.0, 1e-4, -1e-4)]
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *qps)
-    from jaxilc import _solver
+    from jaxilc._solver import _host
 
     calls = []
-    original = _solver._host_solve
-    monkeypatch.setattr(_solver, "_host_solve", lambda *a: calls.append(1) or original(*a))
+    original = _host._host_solve
+    monkeypatch.setattr(_host, "_host_solve", lambda *a: calls.append(1) or original(*a))
     solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-10)
     batch, status, _ = jax.vmap(lambda q: jaxilc.solve_qp(q, solver))(stacked)
     assert len(calls) == 1

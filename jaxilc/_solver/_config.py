@@ -1,0 +1,119 @@
+"""The QP solve's settings, :class:`QPSolver`, and the names of the backends."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from jaxilc._checks import check_int
+
+XLA_BACKENDS = ("auto", "active_set", "interior_point")
+_DEFAULT_TOL = dict.fromkeys(XLA_BACKENDS, 1e-11)
+
+
+@dataclasses.dataclass(frozen=True)
+class QPSolver:
+    """Settings of the QP solve (hashable; static under jit).
+
+    Args:
+        backend: ``"proxsuite"`` (default here) for ProxSuite's own dense API (the reference:
+            warm start, native two-sided rows and box, ``solve_in_parallel`` for batches);
+            one of the solvers inside XLA, exact to round-off and needing a positive
+            definite Hessian: ``"active_set"`` (the dual active-set method, hot-started
+            from the previous QP), ``"interior_point"`` (an interior-point crash start
+            that finds the active set, then the active-set method from it) or ``"auto"``
+            (the policy's default for the condensed form: the active-set method where the
+            last QP's active set moved by at most ``switch`` rows, else the interior-point
+            path; an active-set solve that overruns ``2·switch`` iterations or its slots is
+            handed to the interior-point path); or any qpsolvers backend name
+            (``"proxqp"``, ``"clarabel"``, ``"osqp"``, ...) for comparison.
+        eps_abs, eps_rel: stopping tolerances. For ProxSuite and qpsolvers backends: on the
+            residuals of the (scaled) problem, default ``eps_abs = 1e-12`` (at N = 314,
+            1e-9 left a relative error of 3e-6 in Δu against Clarabel, 1e-12 leaves 2e-9).
+            For ``"active_set"``: a row counts as violated beyond
+            ``eps_abs·(‖x‖ + |bound|)`` on unit-norm rows, default 1e-11; ``eps_rel`` unused.
+        max_iter: iteration limit; reaching it is reported as ``QPStatus.MAX_ITER``.
+        warm_start: start from the previous iteration's multipliers. For ``"active_set"``
+            (default on) the previous active set is the starting guess, pruned to a dual
+            feasible one: the answer does not depend on it. For ProxSuite (default off;
+            single box-free QPs only) it saved ~25% of the iterations on the tests'
+            problems but left errors of 1e-9 m in u where a cold start gives 1e-13.
+        scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`,
+            in :func:`solve_qp` itself; the solution is mapped back exactly). A kept set-up,
+            bands or a working set need it off: they describe the QP as given.
+            Default: on for the host backends (first-order and interior methods need it),
+            off for ``"active_set"``, which normalises its rows itself and whose linear
+            algebra does not depend on the column scaling.
+        proxsuite_preconditioner: let ProxSuite run its own Ruiz preconditioner too. Off
+            by default when ``scaling`` is on: the problem is already equilibrated and
+            ProxSuite's C++ pass cost more than the solve itself (≈80 ms at N = 314).
+        max_active: solvers inside XLA: slots of the hot-started active-set solve (default
+            ``max(128, n/4)``, at most ``n``). By default a QP with more active rows is
+            solved again on the interior-point path, with a slot for every row that can
+            be active; with ``max_active`` given, it is reported as ``QPStatus.SOLVER_ERROR``.
+        switch: ``"auto"`` only: how many rows may have entered or left the last QP's
+            active set for the next QP to start on the active-set path (default
+            ``max(16, n/8)``: where more move, an interior-point solve costs less than one
+            active-set iteration per move).
+        num_threads: threads for a batched ProxSuite solve (default: every core; XLA is
+            idle while the callback runs).
+        options: extra keyword arguments for a qpsolvers backend.
+    """
+
+    backend: str = "proxsuite"
+    eps_abs: float | None = None
+    eps_rel: float = 0.0
+    max_iter: int = 10_000
+    warm_start: bool | None = None
+    scaling: bool | None = None
+    proxsuite_preconditioner: bool | None = None
+    max_active: int | None = None
+    switch: int | None = None
+    num_threads: int | None = None
+    options: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self):
+        xla = self.backend in XLA_BACKENDS
+        if self.scaling is None:
+            object.__setattr__(self, "scaling", not xla)
+        if self.warm_start is None:
+            object.__setattr__(self, "warm_start", xla)
+        if self.proxsuite_preconditioner is None:
+            object.__setattr__(self, "proxsuite_preconditioner", not self.scaling)
+        if not xla and self.backend != "proxsuite":
+            import qpsolvers
+
+            if self.backend not in qpsolvers.available_solvers:
+                raise ValueError(
+                    f"solver backend {self.backend!r} is not available; choose one of "
+                    f"{[*XLA_BACKENDS, 'proxsuite']} or of qpsolvers' "
+                    f"{sorted(qpsolvers.available_solvers)}"
+                )
+        eps = self.tolerance
+        if not (eps >= 0 and self.eps_rel >= 0 and eps + self.eps_rel > 0):
+            raise ValueError("solver eps_abs/eps_rel must be non-negative and not both zero")
+        if self.max_active is not None:
+            check_int(self.max_active, "solver max_active")
+        if self.switch is not None:
+            check_int(self.switch, "solver switch", minimum=0)
+        if isinstance(self.max_iter, bool) or int(self.max_iter) < 1:
+            raise ValueError(f"solver max_iter must be a positive int, got {self.max_iter}")
+
+    @property
+    def tolerance(self) -> float:
+        """``eps_abs``, or the backend's default when it was not given."""
+        return _DEFAULT_TOL.get(self.backend, 1e-12) if self.eps_abs is None else self.eps_abs
+
+    @property
+    def in_xla(self) -> bool:
+        """Whether the backend runs inside XLA (no host callback)."""
+        return self.backend in XLA_BACKENDS
+
+
+def as_solver(solver) -> QPSolver:
+    """A :class:`QPSolver` from a ``QPSolver`` or a backend name."""
+    if isinstance(solver, QPSolver):
+        return solver
+    if isinstance(solver, str):
+        return QPSolver(backend=solver)
+    raise ValueError(f"solver must be a backend name or a QPSolver, got {solver!r}")
