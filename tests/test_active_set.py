@@ -196,7 +196,7 @@ def test_kept_setup_equals_rebuilding_and_the_reference(linear_system, monkeypat
     """A constant Jacobian kept for the run (with and without the Gram matrix, which large
     problems skip) gives the steps of a Jacobian recomputed each QP, and the rms curve of
     the ProxSuite path within 0.1 %."""
-    from jaxilc._solver import _active_set
+    from jaxilc._solver import _rows
 
     problem, plant, G, _ = linear_system
     u0 = problem.target
@@ -210,7 +210,7 @@ def test_kept_setup_equals_rebuilding_and_the_reference(linear_system, monkeypat
         policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(0.8, 0.5), **kw)
         runs[name] = jaxilc.run(policy, plant, u0, 6, key=jax.random.key(1), noise_std=1e-6)
         assert np.all(np.asarray(runs[name].status) == 0), name
-    monkeypatch.setattr(_active_set, "GRAM_MAX", 0)
+    monkeypatch.setattr(_rows, "GRAM_MAX", 0)
     policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(0.8, 0.5), jacobian=F, solver=AS)
     assert policy.init(u0, plant(u0)).kept.setup.gram is None
     no_gram = jaxilc.run(policy, plant, u0, 6, key=jax.random.key(1), noise_std=1e-6)
@@ -240,7 +240,7 @@ def test_rows_as_basis_atoms_and_the_gram_matrix(step_scale):
     [A; C; I] x, the kept Gram matrix is B H Bᵀ, and solves with and without the structure
     agree."""
     from jaxilc._problem import difference_matrix
-    from jaxilc._solver._active_set import _Rows
+    from jaxilc._solver._rows import Rows
 
     N, m_u, dt = 12, 2, 0.1
     n_u = N * m_u
@@ -266,7 +266,7 @@ def test_rows_as_basis_atoms_and_the_gram_matrix(step_scale):
                    lb=-jnp.full(n, 0.3), ub=jnp.full(n, 0.3))
     bands = Bands((1, 2, 3), m_u, dt, step_scale=step_scale)
     kept = setup(qp, bands, gram=True)
-    rows = _Rows(qp.A, qp.C, kept.dense, bands)
+    rows = Rows(qp.A, qp.C, kept.dense, bands)
     idx = jnp.arange(2 + m + n)
     every = np.concatenate([A, C, np.eye(n)])
     np.testing.assert_allclose(rows.gather(idx), every, rtol=0, atol=1e-15)
@@ -294,35 +294,35 @@ def test_rows_as_basis_atoms_and_the_gram_matrix(step_scale):
 def test_schur_factor_updates_equal_a_fresh_factorisation():
     """Bordering (a slot joins) and the rank-one update after a slot leaves give the
     Cholesky factor of the new masked S, as a fresh factorisation does."""
-    from jaxilc._solver._active_set import _drop_slot, _factor
+    from jaxilc._solver._slot_factor import drop_slot, factor
 
     rng = np.random.default_rng(3)
     k, r = 9, 6  # slots, of which the first r are used
     M = rng.standard_normal((k, k + 2))
     S = jnp.asarray(M @ M.T)
     used = jnp.arange(k) < r
-    L = _factor(S, used)
+    L = factor(S, used)
     for j in (0, 2, r - 1):
         idx = jnp.where(used, jnp.arange(k), -1)
-        L2, (idx2, d2) = _drop_slot(L, j, [(idx, -1), (jnp.where(used, jnp.diagonal(S), 0.0), 0.0)])
+        L2, (idx2, d2) = drop_slot(L, j, [(idx, -1), (jnp.where(used, jnp.diagonal(S), 0.0), 0.0)])
         kept = [i for i in range(r) if i != j]
         assert list(np.asarray(idx2)) == kept + [-1] * (k - r + 1)
         S2 = np.zeros((k, k))
         S2[: r - 1, : r - 1] = np.asarray(S)[np.ix_(kept, kept)]
-        np.testing.assert_allclose(L2, _factor(jnp.asarray(S2), idx2 >= 0), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(L2, factor(jnp.asarray(S2), idx2 >= 0), rtol=0, atol=1e-12)
         np.testing.assert_allclose(d2, np.diagonal(S2), rtol=0, atol=0)
     # bordering slot r: w = L^-1 c, pivot S_rr - |w|^2
     w = np.linalg.solve(np.asarray(L), np.where(used, S[:, r], 0.0))
     L_add = np.asarray(L).copy()
     L_add[r] = np.where(np.arange(k) < r, w, 0.0)
     L_add[r, r] = np.sqrt(S[r, r] - w[:r] @ w[:r])
-    np.testing.assert_allclose(L_add, _factor(S, jnp.arange(k) <= r), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(L_add, factor(S, jnp.arange(k) <= r), rtol=0, atol=1e-12)
 
 
 def test_batched_schur_solves_equal_one_at_a_time():
     """Under vmap the Schur solves run as substitution over the batch; each member (own
     number of used slots, leading) gets what LAPACK gives it alone."""
-    from jaxilc._solver._active_set import _factor, _forward_back
+    from jaxilc._solver._slot_factor import factor, forward_back
 
     rng = np.random.default_rng(4)
     k, counts = 8, [0, 3, 8, 5]
@@ -330,19 +330,19 @@ def test_batched_schur_solves_equal_one_at_a_time():
     for r in counts:
         M = rng.standard_normal((k, k + 1))
         used = jnp.arange(k) < r
-        Ls.append(_factor(jnp.asarray(M @ M.T), used))
+        Ls.append(factor(jnp.asarray(M @ M.T), used))
         useds.append(used)
         cols.append(jnp.asarray(rng.standard_normal(k)))
     L, used, col = jnp.stack(Ls), jnp.stack(useds), jnp.stack(cols)
-    w, r = jax.jit(jax.vmap(_forward_back))(L, used, col)
+    w, r = jax.jit(jax.vmap(forward_back))(L, used, col)
     for i in range(len(counts)):
-        w_i, r_i = _forward_back(L[i], used[i], col[i])
+        w_i, r_i = forward_back(L[i], used[i], col[i])
         np.testing.assert_allclose(w[i], w_i, rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(r[i], r_i, rtol=1e-12, atol=1e-12)
         S = np.asarray(L[i] @ L[i].T)[: counts[i], : counts[i]]
         np.testing.assert_allclose(S @ np.asarray(r[i])[: counts[i]], col[i][: counts[i]], rtol=1e-10, atol=1e-10)
-    w_shared, _ = jax.vmap(_forward_back, in_axes=(None, None, 0))(L[2], used[2], col)  # L shared
-    np.testing.assert_allclose(w_shared[1], _forward_back(L[2], used[2], col[1])[0], rtol=1e-13, atol=1e-13)
+    w_shared, _ = jax.vmap(forward_back, in_axes=(None, None, 0))(L[2], used[2], col)  # L shared
+    np.testing.assert_allclose(w_shared[1], forward_back(L[2], used[2], col[1])[0], rtol=1e-13, atol=1e-13)
 
 
 @pytest.mark.parametrize("gram", [True, False])
@@ -352,7 +352,8 @@ def test_a_chain_of_qps_from_the_last_working_set(gram):
     take fewer iterations than cold ones, and the factor carried through 25 QPs still equals
     a fresh factorisation of its S."""
     from jaxilc._solver import empty_working_set, slots, solve_qp_from
-    from jaxilc._solver._active_set import _factor, _Rows
+    from jaxilc._solver._rows import Rows
+    from jaxilc._solver._slot_factor import factor
 
     base = random_qp(5, n=24, m=40, n_eq=1)
     kept = setup(base, gram=gram)
@@ -376,10 +377,10 @@ def test_a_chain_of_qps_from_the_last_working_set(gram):
     assert sum(hot[1:]) < sum(cold[1:])
     used = ws.idx >= 0
     assert int(used.sum()) >= 3
-    rows = _Rows(base.A, base.C, kept.dense, None)  # S of the final set, afresh from the rows
+    rows = Rows(base.A, base.C, kept.dense, None)  # S of the final set, afresh from the rows
     NA = rows.normals(ws.idx, ws.side, kept.norms)
     S = NA @ jnp.linalg.solve(base.P, NA.T)
-    np.testing.assert_allclose(ws.L, _factor(S, used), rtol=0, atol=1e-10 * float(jnp.abs(S).max()))
+    np.testing.assert_allclose(ws.L, factor(S, used), rtol=0, atol=1e-10 * float(jnp.abs(S).max()))
     np.testing.assert_allclose(ws.s_diag, jnp.where(used, jnp.diagonal(S), 0.0), rtol=1e-10, atol=0)
     assert (ws.Y is None) == gram
 
@@ -394,7 +395,8 @@ def test_a_hot_start_whose_rows_mostly_leave(gram):
     vmapped batch (one member from the same QP, one from the new one) equals the members
     solved one at a time."""
     from jaxilc._solver import empty_working_set, slots, solve_qp_from
-    from jaxilc._solver._active_set import _factor, _Rows
+    from jaxilc._solver._rows import Rows
+    from jaxilc._solver._slot_factor import factor
 
     base = random_qp(7, n=24, m=60, n_eq=0, scale=30.0)
     kept = setup(base, gram=gram)
@@ -412,9 +414,9 @@ def test_a_hot_start_whose_rows_mostly_leave(gram):
     stat, prim, wrong_sign, comp = kkt_residuals(flipped, sol)
     assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-9
     used = ws_new.idx >= 0
-    NA = _Rows(base.A, base.C, kept.dense, None).normals(ws_new.idx, ws_new.side, kept.norms)
+    NA = Rows(base.A, base.C, kept.dense, None).normals(ws_new.idx, ws_new.side, kept.norms)
     S = NA @ jnp.linalg.solve(base.P, NA.T)
-    np.testing.assert_allclose(ws_new.L, _factor(S, used), rtol=0, atol=1e-10 * float(jnp.abs(S).max()))
+    np.testing.assert_allclose(ws_new.L, factor(S, used), rtol=0, atol=1e-10 * float(jnp.abs(S).max()))
 
     pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), base, flipped)
     batch = jax.jit(jax.vmap(lambda qp: solve_qp_from(qp, AS, kept=kept, start=ws)))(pair)

@@ -48,18 +48,35 @@ system with :math:`P` itself, so the answer does not carry the inverse's round-o
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jaxilc import _linalg
 from jaxilc._qp import QP
+from jaxilc._solver._rows import (
+    Bands,
+    Rows,
+    Setup,
+    gram_column,
+    setup,
+    solve_leading,
+    solve_rows,
+)
+from jaxilc._solver._slot_factor import (
+    drop_slot,
+    factor,
+    forward_back,
+    keep_slots,
+    moved_where,
+    schur_solve,
+    well_conditioned,
+)
 from jaxilc._solver._status import QPStatus
+
+__all__ = ["Bands", "Setup", "WorkingSet", "empty_working_set", "setup", "slots", "solve"]
 
 # Codes returned by :func:`solve`: the QPStatus codes, and SLOTS, its own: the active set
 # outgrew the slots (the caller hands the QP on to a solve with more of them).
@@ -67,246 +84,6 @@ SOLVED, MAX_ITER, INFEASIBLE, ERROR = (int(s) for s in (QPStatus.SOLVED, QPStatu
                                                          QPStatus.SOLVER_ERROR))
 SLOTS = 8
 assert SLOTS not in set(QPStatus)
-
-
-@dataclasses.dataclass(frozen=True)
-class Bands:
-    r"""Declares that the leading rows of ``C`` are :math:`\mathrm{kron}(D_n, I_{m_u})/dt^n`
-    for each ``n`` in ``orders`` (stacked in that order), so products with them are
-    differences. Static (hashable).
-
-    ``step_scale``: the QP has one variable after the samples, a robust step's scale
-    :math:`t` (:func:`jaxilc._robust.robust_output_rows`), and the rows after the banded ones
-    are laid out as that function builds them: :math:`2 n_u` trust rows
-    :math:`e_b + c_r e_t` (twice over the samples), then two halves of equal size whose rows
-    agree but for their coefficient on :math:`t` (a vertex's upper and lower rows,
-    :math:`g_j \pm c_r e_t`). Each such row is then a unit vector or one shared dense row,
-    plus a multiple of :math:`e_t`: the dense basis holds each :math:`g_j` once."""
-
-    orders: tuple[int, ...]
-    n_inputs: int
-    dt: float
-    step_scale: bool = False
-
-    @property
-    def extra(self) -> int:
-        """Variables after the samples."""
-        return int(self.step_scale)
-
-    @property
-    def n_atoms(self) -> int:
-        """The most basis vectors a row combines (:meth:`_Rows.atoms`)."""
-        return max(max(self.orders, default=0) + 1, 1 + self.extra)
-
-    def n_samples(self, n: int) -> int:
-        return (n - self.extra) // self.n_inputs
-
-    def n_rows(self, n: int) -> int:
-        N = self.n_samples(n)
-        return sum((N - k) * self.n_inputs for k in self.orders)
-
-    def apply(self, x: jax.Array) -> jax.Array:
-        X = x[: x.shape[0] - self.extra].reshape(-1, self.n_inputs)
-        parts = [jnp.diff(X, n=k, axis=0).ravel() / self.dt**k for k in self.orders]
-        return jnp.concatenate(parts) if parts else jnp.zeros((0,), x.dtype)
-
-    def n_trust(self, n: int) -> int:
-        """Trust rows after the banded ones (``step_scale``)."""
-        return 2 * (n - self.extra) if self.step_scale else 0
-
-    def norms(self, n: int) -> np.ndarray:
-        r"""Banded rows' norms: :math:`\sqrt{\binom{2n}{n}}/dt^n` for every row of order ``n``."""
-        N = self.n_samples(n)
-        parts = [
-            np.full((N - k) * self.n_inputs, math.sqrt(math.comb(2 * k, k)) / self.dt**k)
-            for k in self.orders
-        ]
-        return np.concatenate(parts) if parts else np.zeros((0,))
-
-
-class Setup(NamedTuple):
-    r"""What a QP's ``P`` and rows fix: the Cholesky factor ``L`` of :math:`P + \rho I` with
-    ``rho`` 0 when ``P ≻ 0`` (else the proximal weight), whether it exists (``ok``), the
-    norms of the rows ``[A; C; I]``, the dense rows of the basis (:func:`_dense_basis`) and, for a set-up
-    kept over many QPs (``setup(..., gram=True)``), :math:`H = (P + \rho I)^{-1}` and the
-    rows' Gram matrix."""
-
-    L: jax.Array
-    ok: jax.Array
-    rho: jax.Array
-    norms: jax.Array
-    dense: jax.Array
-    H: jax.Array | None = None
-    gram: jax.Array | None = None
-
-    def solve_P(self, b: jax.Array) -> jax.Array:
-        r""":math:`(P + \rho I)^{-1} b`: a product with ``H`` where kept, else two
-        triangular solves (cheaper than forming the inverse for one QP)."""
-        return self.H @ b if self.H is not None else _linalg.cho_solve(self.L, b)
-
-
-# P counts as positive definite when its Cholesky pivots stay above this fraction of the
-# largest (a condition number below about 1e14); otherwise rho = PROX * max(diag P).
-PIVOT, PROX = 1e-7, 1e-8
-
-
-def _cholesky(P):
-    L = _linalg.cholesky(P)
-    d = jnp.diagonal(L)
-    ok = jnp.all(jnp.isfinite(L)) & (jnp.min(d) > PIVOT * jnp.max(jnp.abs(d)))
-    return jnp.where(ok, L, jnp.eye(P.shape[0], dtype=P.dtype)), ok
-
-
-@_linalg.one_at_a_time  # member by member, so that the second factorisation is rare
-def _proximal_cholesky(P):
-    L, definite = _cholesky(P)
-    rho = jnp.where(definite, 0.0, PROX * jnp.max(jnp.abs(jnp.diagonal(P)), initial=1.0))
-
-    def regularised():
-        L, ok = _cholesky(P + rho * jnp.eye(P.shape[0], dtype=P.dtype))
-        return L, ok
-
-    L, ok = jax.lax.cond(definite, lambda: (L, definite), regularised)
-    return L, ok, rho
-
-
-# the largest basis (n + dense rows) whose Gram matrix setup(gram=True) keeps (128 MB)
-GRAM_MAX = 4096
-
-
-def setup(qp: QP, bands: Bands | None = None, gram: bool = False) -> Setup:
-    r"""The Cholesky factor of ``P`` (of :math:`P + \rho I` for the proximal iterations
-    when ``P`` is only semi-definite) and the row data of ``qp``: once per run when only
-    ``q`` and the bounds change.
-
-    ``gram`` (worth it when the set-up serves many QPs): also form
-    :math:`H = (P + \rho I)^{-1}` and keep :math:`K = B H B^\top` for the basis
-    :math:`B = [I; A; C_{dense}]` of every row (a banded row is a combination of at most
-    four unit vectors), so that the hot start's :math:`Y = H N_\mathcal A^\top` and each
-    new :math:`H n_p` are gathered from :math:`K` instead of multiplied
-    (:math:`O(nk)` instead of :math:`O(n^2 k)`). :math:`K` is skipped when the basis has
-    more than ``GRAM_MAX`` vectors."""
-    P = jax.lax.stop_gradient(qp.P)  # the solution's derivative comes from the QP's VJP
-    L, ok, rho = _proximal_cholesky(P)
-    n = qp.q.shape[0]
-    dense = _dense_basis(qp.C, bands)
-    parts = [jnp.linalg.norm(qp.A, axis=1)] if qp.A.shape[0] else []
-    if bands is not None:
-        parts.append(jnp.asarray(bands.norms(n)))
-    parts += [jnp.linalg.norm(qp.C[0 if bands is None else bands.n_rows(n):], axis=1), jnp.ones(n, P.dtype)]
-    norms = jnp.concatenate(parts)
-    H = K = None
-    if gram:
-        H = _linalg.cho_solve(L, jnp.eye(n, dtype=P.dtype))
-        H = 0.5 * (H + H.T)
-        if n + qp.A.shape[0] + dense.shape[0] <= GRAM_MAX:
-            D = jnp.concatenate([qp.A, dense])
-            W = H @ D.T
-            K = jnp.block([[H, W], [W.T, D @ W]])
-    return Setup(L, ok, rho, jnp.where(norms > 0, norms, 1.0), dense, H, K)
-
-
-def _dense_basis(C: jax.Array, bands: Bands | None) -> jax.Array:
-    """The dense rows of the basis: the rows of ``C`` after the banded ones, or with a step
-    scale (:class:`Bands`) each vertex row once, its coefficient on the scale zeroed."""
-    if bands is None:
-        return C
-    n = C.shape[1]
-    rest = C[bands.n_rows(n) + bands.n_trust(n):]
-    if not bands.step_scale:
-        return rest
-    return rest[: rest.shape[0] // 2].at[:, -1].set(0.0)
-
-
-class _Rows(NamedTuple):
-    """All constraint rows of a QP, ``[A; C; I]``, with products that use their structure."""
-
-    A: jax.Array
-    C: jax.Array
-    dense: jax.Array  # the dense rows of the basis (see _dense_basis)
-    bands: Bands | None
-
-    @property
-    def sizes(self):
-        return self.A.shape[0], self.C.shape[0], self.C.shape[1]
-
-    def matvec(self, x):
-        parts = [self.A @ x] if self.A.shape[0] else []
-        if self.bands is not None:
-            parts.append(self.bands.apply(x))
-        if self.bands is not None and self.bands.step_scale:
-            g = self.dense @ x
-            shared = jnp.concatenate([x[:-1], x[:-1], g, g])
-            parts.append(shared + self.C[self.bands.n_rows(x.shape[0]):, -1] * x[-1])
-        elif self.dense.shape[0]:
-            parts.append(self.dense @ x)
-        parts.append(x)
-        return jnp.concatenate(parts)
-
-    def rmatvec(self, z):
-        """:math:`[A; C; I]^\top z` (the transpose of :meth:`matvec`)."""
-        x = jnp.zeros(self.C.shape[1], z.dtype)
-        return jax.linear_transpose(self.matvec, x)(z)[0]
-
-    def atoms(self, idx):
-        """Rows ``idx`` as combinations of at most ``U`` vectors of the basis
-        :math:`[I; A; C_{dense}]` (see :func:`setup`): ``(k, U)`` basis indices and weights."""
-        n_eq, m, n = self.sizes
-        orders = () if self.bands is None else self.bands.orders
-        U = 1 if self.bands is None else self.bands.n_atoms
-        t = jnp.arange(U)
-        box = idx - n_eq - m
-        cols = jnp.where(t[None, :] == 0, jnp.clip(box, 0, n - 1)[:, None], 0)
-        coefs = jnp.where((t[None, :] == 0) & (box >= 0)[:, None], 1.0, 0.0)
-        r = idx - n_eq  # row of C
-        start = 0
-        for order in orders:
-            m_u, dt = self.bands.n_inputs, self.bands.dt
-            size = (self.bands.n_samples(n) - order) * m_u
-            inside = (r >= start) & (r < start + size)
-            local = jnp.clip(r - start, 0, size - 1)
-            c = ((local // m_u)[:, None] + t[None, :]) * m_u + (local % m_u)[:, None]
-            w = np.array([(-1) ** (order - i) * math.comb(order, i) / dt**order if i <= order else 0.0
-                          for i in range(U)])
-            cols = jnp.where(inside[:, None], jnp.clip(c, 0, n - 1), cols)
-            coefs = jnp.where(inside[:, None], jnp.asarray(w)[None, :], coefs)
-            start += size
-        if self.bands is not None and self.bands.step_scale:  # a unit or basis row, and c e_t
-            rest, n_trust = r - start, self.bands.n_trust(n)
-            trust, coupled = (rest >= 0) & (rest < n_trust), (rest >= 0) & (r < m)
-            half = max((m - start - n_trust) // 2, 1)
-            first = jnp.where(trust, rest % (n - 1), n + n_eq + (rest - n_trust) % half)
-            c = self.C[jnp.clip(r, 0, m - 1), n - 1]
-            pick = lambda a, b: jnp.where(t[None, :] == 0, a[:, None], jnp.where(t[None, :] == 1, b, 0))
-            cols = jnp.where(coupled[:, None], pick(first, n - 1), cols)
-            coefs = jnp.where(coupled[:, None], pick(jnp.ones_like(c), c[:, None]), coefs)
-            start = m
-        dense = ((idx < n_eq) | ((r >= start) & (r < m)))
-        basis = jnp.where(idx < n_eq, n + idx, n + n_eq + r - start)
-        cols = jnp.where(dense[:, None] & (t[None, :] == 0), basis[:, None], jnp.where(dense[:, None], 0, cols))
-        coefs = jnp.where(dense[:, None], jnp.where(t[None, :] == 0, 1.0, 0.0), coefs)
-        return cols.astype(jnp.int32), coefs.astype(self.C.dtype)
-
-    def normals(self, idx, side, norms):
-        """The signed normalised rows ``side · rows[idx] / norms[idx]``, zero where ``idx < 0``."""
-        i = jnp.maximum(idx, 0)
-        return jnp.where((idx >= 0)[:, None], (side / norms[i])[:, None] * self.gather(i), 0.0)
-
-    def gather(self, idx):
-        """Rows ``idx`` (``(k,)`` ints into ``[A; C; I]``) as a ``(k, n)`` array, built from
-        their atoms: the full ``C`` (banded rows included) is never read."""
-        n_eq, _, n = self.sizes
-        cols, coefs = self.atoms(idx)
-        unit = cols < n
-        rows = jnp.zeros((idx.shape[0], n), self.C.dtype).at[
-            jnp.arange(idx.shape[0])[:, None], jnp.where(unit, cols, n)].add(
-            jnp.where(unit, coefs, 0.0), mode="drop")
-        basis = cols[:, 0] - n  # an equality or basis row: its first atom, of weight 1
-        for start, block in ((0, self.A), (n_eq, self.dense)):
-            if block.shape[0]:
-                inside = (basis >= start) & (basis < start + block.shape[0])
-                rows = rows + jnp.where(inside[:, None], block[jnp.clip(basis - start, 0, block.shape[0] - 1)], 0.0)
-        return rows
 
 
 class _State(NamedTuple):
@@ -328,155 +105,6 @@ class _State(NamedTuple):
     code: jax.Array  # SOLVED / MAX_ITER / INFEASIBLE / ERROR, valid once done
     done: jax.Array
     full: jax.Array  # the active set outgrew the slots
-
-
-def _masked(S, used):
-    both = used[:, None] & used[None, :]
-    return jnp.where(both, S, 0.0) + jnp.diag(jnp.where(used, 0.0, 1.0))
-
-
-# columns of H N^T solved at a time (a per-QP set-up): a cold start solves for the rows it
-# starts with, not for every slot
-CHUNK = 16
-
-
-def _solve_leading(kept: Setup, N, count):
-    r""":math:`(P + \rho I)^{-1} N^\top` ``(n, k)`` for rows ``N`` ``(k, n)`` that are zero
-    after the first ``count``: two triangular solves for ``CHUNK`` columns at a time, up to
-    ``count`` (the used slots lead), the other columns zero."""
-    k, n = N.shape
-    if k <= CHUNK:
-        return kept.solve_P(N.T)
-    chunks = -(-k // CHUNK)
-    padded = jnp.zeros((chunks * CHUNK, n), N.dtype).at[:k].set(N)
-
-    def solve_chunk(c):
-        i, Y = c
-        block = jax.lax.dynamic_slice_in_dim(padded, i * CHUNK, CHUNK)
-        return i + 1, jax.lax.dynamic_update_slice_in_dim(Y, kept.solve_P(block.T), i * CHUNK, axis=1)
-
-    init = (jnp.int32(0), jnp.zeros((n, chunks * CHUNK), N.dtype))
-    _, Y = jax.lax.while_loop(lambda c: c[0] * CHUNK < count, solve_chunk, init)
-    return Y[:, :k]
-
-
-def _solve_rows(kept: Setup, rows: _Rows, idx, scale, N, count=None):
-    """:math:`(P + \rho I)^{-1} N^\top` for the rows ``N = scale · rows[idx]``: gathered
-    from the kept Gram matrix where there is one, else solved (only for the first
-    ``count`` rows where the others are zero)."""
-    if kept.gram is None:
-        return kept.solve_P(N.T) if count is None else _solve_leading(kept, N, count)
-    cols, coefs = rows.atoms(idx)
-    n = N.shape[1]
-    return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
-
-
-def _gram_column(kept: Setup, rows: _Rows, idx, scale, p, scale_p):
-    r""":math:`N H n_p` for the rows ``N = scale · rows[idx]`` and :math:`n_p` = ``scale_p ·
-    rows[p]``, and :math:`n_p^\top H n_p`: ``U × U`` entries of the kept Gram matrix a row."""
-    cols, coefs = rows.atoms(jnp.concatenate([jnp.maximum(idx, 0), p[None]]))
-    w = jnp.concatenate([scale, scale_p[None]])[:, None] * coefs
-    block = kept.gram[cols[:, :, None], cols[-1][None, None, :]]  # (k + 1, U, U)
-    out = jnp.einsum("ku,kuv,v->k", w, block, w[-1])
-    return out[:-1], out[-1]
-
-
-def _factor(S, used):
-    return _linalg.cholesky(_masked(S, used))
-
-
-@jax.custom_batching.custom_vmap
-def _forward_back(L, used, col):
-    r""":math:`w = L^{-1}c` and :math:`r = L^{-\top}w = S^{-1}c` on the used slots (the
-    leading ones; ``L`` is the identity on the others). One problem: LAPACK's triangular
-    solves. A batch: substitution over the rows up to the most used slots of any member,
-    every member at once (about as fast, in the case study's batched studies, as one
-    LAPACK call a member: docs/engine.md)."""
-    w = jnp.where(used, _linalg.solve_lower(L, jnp.where(used, col, 0.0)), 0.0)
-    r = jnp.where(used, _linalg.solve_lower_t(L, w), 0.0)
-    return w, r
-
-
-@_forward_back.def_vmap
-def _forward_back_batched(axis_size, in_batched, L, used, col):
-    L, used, col = (a if b else jnp.broadcast_to(a, (axis_size, *a.shape)) for a, b in zip((L, used, col), in_batched))
-    rows = jnp.max(jnp.sum(used, axis=1))
-    diag = jnp.diagonal(L, axis1=1, axis2=2)
-    c = jnp.where(used, col, 0.0)
-
-    def forward(i, w):  # w_i = (c_i - L_i: w) / L_ii, rows read whole (w_j = 0 for j >= i)
-        return w.at[:, i].set((c[:, i] - jnp.einsum("bj,bj->b", L[:, i], w)) / diag[:, i])
-
-    def back(t, r):  # column sweep: r_i /= L_ii, then r_:i -= r_i L_i,:i
-        i = rows - 1 - t
-        ri = r[:, i] / diag[:, i]
-        return r.at[:, i].set(ri) - jnp.where(jnp.arange(L.shape[1]) < i, ri[:, None] * L[:, i], 0.0)
-
-    w = jnp.where(used, jax.lax.fori_loop(0, rows, forward, jnp.zeros_like(c)), 0.0)
-    r = jnp.where(used, jax.lax.fori_loop(0, rows, back, w), 0.0)
-    return (w, r), (True, True)
-
-
-def _rank_one_update(L, v):
-    r"""Lower :math:`L'` with :math:`L'L'^\top = LL^\top + vv^\top`: with :math:`w = L^{-1}v`,
-    :math:`I + ww^\top = MM^\top` has :math:`M_{jj} = \sqrt{t_j/t_{j-1}}`,
-    :math:`M_{ij} = w_i\beta_j` (:math:`i > j`), :math:`\beta_j = w_j/\sqrt{t_j t_{j-1}}`,
-    :math:`t_j = 1 + \sum_{l \le j} w_l^2`, and :math:`L' = LM` costs :math:`O(k^2)`
-    (Gill, Golub, Murray and Saunders 1974)."""
-    w = _linalg.solve_lower(L, v)
-    t = 1.0 + jax.lax.associative_scan(jnp.add, w**2)  # (XLA's cumsum is quadratic on the CPU)
-    t_prev = jnp.concatenate([jnp.ones(1, t.dtype), t[:-1]])
-    Lw = L * w[None, :]
-    after = jax.lax.associative_scan(jnp.add, Lw, reverse=True, axis=1) - Lw  # sum over l > j
-    return jnp.tril(L * jnp.sqrt(t / t_prev)[None, :] + after * (w / jnp.sqrt(t * t_prev))[None, :])
-
-
-def _drop_slot(L, j, vectors):
-    r"""Slot ``j`` leaves: the slots after it move down one (the free one goes last), and
-    the factor loses row and column ``j``; the rows below then need
-    :math:`L_{33}'L_{33}'^\top = L_{33}L_{33}^\top + l_{32}l_{32}^\top` (:func:`_rank_one_update`).
-    ``vectors``: ``(array, value for the freed slot)`` pairs, their rows permuted alike."""
-    k = L.shape[0]
-    pos = jnp.arange(k)
-    perm = jnp.where(pos < j, pos, pos + 1).at[k - 1].set(j)
-    last = pos == k - 1
-    Ls = L[perm][:, perm]
-    v = jnp.where(last, 0.0, Ls[:, k - 1])
-    Ls = jnp.where(last[None, :] | last[:, None], jnp.where(last[None, :] & last[:, None], 1.0, 0.0), Ls)
-    moved = [jnp.where(last.reshape(-1, *(1,) * (a.ndim - 1)), fill, a[perm]) for a, fill in vectors]
-    return _rank_one_update(Ls, v), moved
-
-
-def _keep_slots(L, keep, vectors):
-    r"""Only the slots where ``keep`` holds stay, moved to the front in their order; the
-    factor of their :math:`S` (a principal submatrix of :math:`LL^\top`) is computed afresh:
-    :math:`O(k^3)` once, where many rows leave at once (a hot start from a QP whose inputs
-    swung across the limits drops hundreds) instead of a rank-one update per leaving row.
-    ``vectors``: ``(array, value for a freed slot)`` pairs, their rows moved alike."""
-    order = jnp.argsort(~keep, stable=True)
-    kept = keep[order]
-    S = (L @ L.T)[order][:, order]
-    moved = [jnp.where(kept.reshape(-1, *(1,) * (a.ndim - 1)), a[order], fill) for a, fill in vectors]
-    return _factor(S, kept), moved
-
-
-def _moved_where(move, pred, L, arg, vectors):
-    """``move(L, arg, vectors)`` (:func:`_drop_slot` or :func:`_keep_slots`) where ``pred``
-    holds (else everything unchanged), computed only then: under ``vmap``, when some member
-    needs it (see :func:`_linalg.where_needed`)."""
-    fills = tuple(fill for _, fill in vectors)
-
-    def moved(working, arg):
-        L, out = move(working[0], arg, list(zip(working[1:], fills)))
-        return (L, *out)
-
-    L, *out = _linalg.where_needed(moved)(pred, (L, *(a for a, _ in vectors)), arg)
-    return L, out
-
-
-def _schur_solve(L, used, rhs):
-    """:math:`S^{-1}` rhs on the used slots (zero elsewhere), ``L`` from :func:`_factor`."""
-    return _forward_back(L, used, rhs)[1]
 
 
 def slots(n: int, m_total: int, max_active: int | None) -> int:
@@ -511,7 +139,7 @@ def empty_working_set(k: int, n: int | None = None, dtype=jnp.float64) -> Workin
                       jnp.eye(k, dtype=dtype), Y)
 
 
-def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
+def _set_from_multipliers(rows: Rows, kept: Setup, warm_z, k):
     """The rows with the ``k`` largest nonzero multipliers in ``warm_z`` (its sign gives the
     side), with their :math:`S` and its factor; where their normals are linearly dependent
     (a degenerate guess, e.g. an interior-point crash start at a vertex), only an
@@ -524,10 +152,10 @@ def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
     def build(idx, side, rows, kept):
         used = idx >= 0
         NA = rows.normals(idx, side, kept.norms)
-        Y = _solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0),
+        Y = solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0),
                         NA, count=jnp.sum(used))
         S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
-        return NA, WorkingSet(idx, side, jnp.diagonal(S), _factor(S, used), Y.T if kept.gram is None else None)
+        return NA, WorkingSet(idx, side, jnp.diagonal(S), factor(S, used), Y.T if kept.gram is None else None)
 
     NA, ws = build(idx, side, rows, kept)
 
@@ -536,14 +164,9 @@ def _set_from_multipliers(rows: _Rows, kept: Setup, warm_z, k):
         d = jnp.abs(jnp.diagonal(R))
         keep = jnp.zeros(k, bool).at[pivots].set(d > 1e-6 * jnp.max(d, initial=0.0)) & (ws.idx >= 0)
         order = jnp.argsort(~keep, stable=True)
-        return build(jnp.where(keep[order], ws.idx[order], -1), ws.side[order], _Rows(*matrices, rows.bands), kept)[1]
+        return build(jnp.where(keep[order], ws.idx[order], -1), ws.side[order], Rows(*matrices, rows.bands), kept)[1]
 
-    return _linalg.where_needed(independent)(~_well(ws.L, ws.s_diag), ws, NA, (rows.A, rows.C, rows.dense), kept)
-
-
-def _well(L, s_diag):
-    """Whether the factor ``L`` of :math:`S` is finite and its pivots are not negligible."""
-    return jnp.all(jnp.isfinite(L)) & (jnp.min(jnp.diagonal(L)) ** 2 > 1e-13 * jnp.max(s_diag, initial=1.0))
+    return _linalg.where_needed(independent)(~well_conditioned(ws.L, ws.s_diag), ws, NA, (rows.A, rows.C, rows.dense), kept)
 
 
 def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
@@ -560,7 +183,7 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     over the same rows, each hot-started from the last, until
     :math:`\|x_{j+1} - x_j\|_\infty \le 10\,\mathrm{rtol}\,\max(\|x_{j+1}\|_\infty, \mathrm{rtol})`
     (``MAX_ITER`` after ``max_prox`` of them, e.g. for an unbounded QP)."""
-    rows = _Rows(qp.A, qp.C, kept.dense, bands)
+    rows = Rows(qp.A, qp.C, kept.dense, bands)
     if start is None:
         n = qp.q.shape[0]
         start = _set_from_multipliers(rows, kept, warm_z, slots(n, warm_z.shape[0], max_active))
@@ -568,7 +191,7 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
         start = start._replace(Y=None)  # products with the slots use the shared H
     elif start.Y is None:
         NA = rows.normals(start.idx, start.side, kept.norms)
-        start = start._replace(Y=_solve_leading(kept, NA, jnp.sum(start.idx >= 0)).T)
+        start = start._replace(Y=solve_leading(kept, NA, jnp.sum(start.idx >= 0)).T)
     inner = functools.partial(_solve_definite, qp, kept, rows, rtol=rtol)
     prox = kept.rho > 0
 
@@ -591,7 +214,7 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     return x, z, code, iters, ws
 
 
-def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: WorkingSet,
+def _solve_definite(qp: QP, kept: Setup, rows: Rows, q: jax.Array, start: WorkingSet,
                     active: jax.Array, max_iter, *, rtol: float):
     """The dual active-set method for ``P + rho I`` (``kept``) and linear term ``q``, from
     the working set ``start``."""
@@ -632,16 +255,16 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
     def prune(c):  # every row with a negative multiplier leaves, then the rest are solved again
         idx, side, s_diag, L, rhs, bad, Y, _, _ = c
         used = idx >= 0
-        mu = _schur_solve(L, used, rhs)
+        mu = schur_solve(L, used, rhs)
         leave = used & (bad | (mu < 0))
         vectors = [(idx, -1), (side, 1.0), (s_diag, 0.0), (rhs, 0.0)] + ([] if Y is None else [(Y, 0.0)])
-        L, (idx, side, s_diag, rhs, *Y) = _moved_where(_keep_slots, jnp.any(leave), L, used & ~leave, vectors)
+        L, (idx, side, s_diag, rhs, *Y) = moved_where(keep_slots, jnp.any(leave), L, used & ~leave, vectors)
         return idx, side, s_diag, L, rhs, jnp.zeros_like(bad), Y[0] if Y else None, mu, jnp.any(leave)
 
     idx, side, s_diag, L, _, _, Y, mu, _ = jax.lax.while_loop(
         lambda c: c[-1], prune, (idx, side, s_diag, L, rhs, bad, Y, jnp.zeros(k0, dtype), True))
     used = idx >= 0
-    well = _well(L, s_diag)
+    well = well_conditioned(L, s_diag)
     used &= well  # an ill-conditioned warm set: start cold
     L = jnp.where(well, L, jnp.eye(k0, dtype=dtype))
     mu = jnp.where(used, mu, 0.0)
@@ -678,17 +301,17 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         pend_side = jnp.where(new, s_new, st.pend_side)
         mu_p = jnp.where(new, 0.0, st.mu_p)
         n_new = rows.normals(p[None], s_new[None], norms)
-        y_new = _solve_rows(kept, rows, p[None], (s_new / norms[p])[None], n_new)[:, 0]
+        y_new = solve_rows(kept, rows, p[None], (s_new / norms[p])[None], n_new)[:, 0]
         y_p = jnp.where(new, y_new, st.y_p)
         if st.Y is not None:  # N_A H n_new and n_new^T H n_new
             col_new, d_new = jnp.where(used, st.Y @ n_new[0], 0.0), jnp.dot(n_new[0], y_new)
         else:
-            col_new, d_new = _gram_column(kept, rows, st.idx, jnp.where(used, st.side / norms[jnp.maximum(st.idx, 0)], 0.0),
+            col_new, d_new = gram_column(kept, rows, st.idx, jnp.where(used, st.side / norms[jnp.maximum(st.idx, 0)], 0.0),
                                           p, s_new / norms[p])
         col_p = jnp.where(new, col_new, st.col_p)
         d_p = jnp.where(new, d_new, st.d_p)
         # 2. one step towards it: dx = H (n_p - N_A^T r), n_p^T dx = d_p - col_p^T r
-        w, r = _forward_back(st.L, used, col_p)
+        w, r = forward_back(st.L, used, col_p)
         dx = y_p - h_normals_t(r, st.idx, st.side, st.Y)
         theta = d_p - jnp.dot(w, w)  # = d_p - col_p^T r
         reach = theta > 1e-14 * jnp.maximum(d_p, 1e-300)
@@ -719,7 +342,7 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         mu = into_free(mu, mu_p)
         Y = None if st.Y is None else into_free(st.Y, y_p)
         rest = [(idx, -1), (side, 1.0), (mu, 0.0), (col_p, 0.0), (s_diag, 0.0)] + ([] if Y is None else [(Y, 0.0)])
-        L, moved = _moved_where(_drop_slot, do_drop, L, j, rest)
+        L, moved = moved_where(drop_slot, do_drop, L, j, rest)
         idx, side, mu, col_p, s_diag = moved[:5]
         Y = None if Y is None else moved[5]
         gone = jnp.where(do_drop, st.idx[j], m_total)
@@ -743,12 +366,12 @@ def _solve_definite(qp: QP, kept: Setup, rows: _Rows, q: jax.Array, start: Worki
         used = st.idx >= 0
         L = st.L
         beta = jnp.where(used, bound_of(jnp.maximum(st.idx, 0), st.side), 0.0)
-        mu = _schur_solve(L, used, normals_times(x0, st.idx, st.side) - beta)
+        mu = schur_solve(L, used, normals_times(x0, st.idx, st.side) - beta)
         x = x0 - h_normals_t(mu, st.idx, st.side, st.Y)
         r1 = qp.P @ x + kept.rho * x + q + normals_t_times(mu, st.idx, st.side)
         r2 = jnp.where(used, normals_times(x, st.idx, st.side) - beta, 0.0)
         h_r1 = st.Y @ r1 if st.Y is not None else normals_times(kept.solve_P(r1), st.idx, st.side)
-        dmu = _schur_solve(L, used, r2 - h_r1)
+        dmu = schur_solve(L, used, r2 - h_r1)
         x = x - kept.solve_P(r1 + normals_t_times(dmu, st.idx, st.side))
         mu = mu + dmu
         z = jnp.zeros(m_total, dtype).at[jnp.where(used, st.idx, m_total)].add(
