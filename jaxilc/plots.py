@@ -247,6 +247,25 @@ def xy_detail(path, target, trajectories, *, band=20e-6, title, zoom=None, dt=No
     return _save(fig, path)
 
 
+def model_errors_along(path, panels, *, title):
+    """σ of models' prediction errors on the inputs a run applied, per iteration: one panel
+    per run, one curve (median with a lo-hi band over realizations) per (model, reference).
+
+    ``panels``: run label -> {curve label -> {"median", "lo", "hi"}}, each (K+1,) in metres.
+    """
+    from matplotlib.ticker import MaxNLocator
+
+    items = _curves("panels", panels)
+    fig, axes = _figure((6 * len(items), 4.5), 1, len(items), sharey=True)
+    for ax, (run, curves) in zip(axes, items):
+        _plot_bands(ax, _bands(f"panels[{run!r}]", curves))
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        _finish(ax, "iteration", "σ of the prediction error (µm)", log=True)
+        ax.set_title(run)
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
 def normalised_vs_iteration(path, curves, *, title):
     """rms error normalised by its iteration-0 value, one curve per label (e.g. "c = 0.2").
 

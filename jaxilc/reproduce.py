@@ -28,6 +28,7 @@ FIGURES = (
     "xy_detail.png",
     "normalised_vs_iteration.png",
     "rms_vs_c.png",
+    "model_errors_along.png",
 )
 
 
@@ -130,6 +131,21 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
                                     "hi": grid.summary.q95[in_grid, k]} for k in sorted({k_first, k_last})}
     plots.rms_vs_c(out / FIGURES[6], c_vals, at, title=f"LM, time-optimal initialisation; {regime}")
     studies["rms_vs_c"] = {"c": c_vals.tolist(), **{label: _band_um(b) for label, b in at.items()}}
+
+    say("models' errors along the iterates ...")
+    along = {}
+    for name in models:
+        u = runs["init_xi", name, "constant_velocity"].result.u[0]  # (R, K+1, N, 2), c = settings.c
+        sigma = stage.errors_along(u)  # pair -> (R, K+1), µm
+        along[f"{name} run"] = {pair: {"median": np.median(s, axis=0), "lo": np.quantile(s, 0.05, axis=0),
+                                       "hi": np.quantile(s, 0.95, axis=0)} for pair, s in sigma.items()}
+    plots.model_errors_along(out / FIGURES[7], {run: {pair: {k: v * 1e-6 for k, v in band.items()}
+                                                       for pair, band in curves.items()}
+                                                 for run, curves in along.items()},
+                             title=f"models against the simulator ('stage') and against NL2 on each run's inputs u_k, "
+                             f"constant-velocity start, c = {settings.c:g}\n{regime}")
+    studies["model_errors_along"] = {run: {pair: {k: np.round(v, 4).tolist() for k, v in band.items()}
+                                           for pair, band in curves.items()} for run, curves in along.items()}
 
     finals = {"constant_velocity": curves_xi["LM"]["median"][-1],
               **{kind: runs["inits", "LM", kind].summary.median[0, -1] for kind in ("time_optimal", "refined")}}

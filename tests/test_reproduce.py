@@ -28,6 +28,13 @@ def test_quick_run_writes_every_figure_and_the_documented_results(quick_run):
     assert not any(results["rejected_steps"]["per_study"].values())  # the study's regime: every QP solves
     assert set(results["sigma_um"]) == {"lm", "nl1", "nl2"}
     assert set(results["studies"]) == {name[:-4] for name in reproduce.FIGURES}
+    along = results["studies"]["model_errors_along"]
+    assert set(along) == {"LM run", "NL1 run"}
+    for curves in along.values():
+        assert set(curves) == {f"{a} - {b}" for a, b in stage.PAIRS_ALONG}
+        for band in curves.values():
+            assert len(band["median"]) == results["settings"]["iterations"] + 1
+            assert np.all(np.array(band["lo"]) <= np.array(band["hi"])) and min(band["lo"]) > 0
     for finding in results["findings"]:
         assert set(finding) == {"finding", "reproduced", "evidence"} and isinstance(finding["reproduced"], bool)
     assert len(results["findings"]) == 5
@@ -115,3 +122,24 @@ def test_findings_follow_the_figures():
     two_earlier = {"LM": band(np.r_[fast[2:], fast[-1], fast[-1]]), "NL1": band(fast)}
     assert stage.findings(one_earlier, finals, spreads, grid)[2]["reproduced"] is False
     assert stage.findings(two_earlier, finals, spreads, grid)[2]["reproduced"] is True
+
+
+def test_the_commands_compile_cache_is_jaxs_own_folder_ours_or_none(monkeypatch, tmp_path):
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        cli._compile_cache(str(tmp_path))
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path)
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
+        cli._compile_cache(None)
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "jax")
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+        monkeypatch.setenv("HOME", str(tmp_path))
+        cli._compile_cache(None)
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / ".cache" / "jaxilc" / "xla")
+        jax.config.update("jax_compilation_cache_dir", before)
+        cli._compile_cache("off")
+        assert jax.config.jax_compilation_cache_dir == before
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)

@@ -55,6 +55,21 @@ def test_sigma_table_ordering_of_the_shipped_models():
     assert sigma["nl2"]["held_out"] < sigma["nl1"]["held_out"]
 
 
+def test_errors_along_a_runs_inputs_are_each_pairs_sigma_per_input():
+    u0 = stage.initial_input("constant_velocity")
+    u = jnp.stack([jnp.stack([u0, 0.9 * u0, u0 + 1e-4])] * 2)  # (2 realizations, 3 iterates, N, 2)
+    along = stage.errors_along(u)
+    assert set(along) == {f"{a} - {b}" for a, b in stage.PAIRS_ALONG}
+    machines = {"stage": stage.simulator(), **{name: stage.load_model(name) for name in stage.MODELS}}
+    for a, b in stage.PAIRS_ALONG:
+        got = along[f"{a} - {b}"]
+        assert got.shape == (2, 3)
+        for k in range(3):
+            direct = 1e6 * np.std(np.asarray(machines[a](u[0, k])) - np.asarray(machines[b](u[0, k])))
+            np.testing.assert_allclose(got[0, k], direct, rtol=1e-9)
+        np.testing.assert_array_equal(got[0], got[1])
+
+
 def test_saved_and_loaded_weights_give_identical_outputs(tmp_path):
     u = stage.letter_r(64)
     lm = _models.read_lm(_models.WEIGHTS_DIR / "lm.npz")

@@ -39,7 +39,7 @@ from jaxilc.models import (
     windowed_jacobian,
 )
 from jaxilc.stage import _data
-from jaxilc.stage._simulator import checked_plant
+from jaxilc.stage._simulator import checked_plant, simulator
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 MODELS = ("lm", "nl1", "nl2")
@@ -209,6 +209,27 @@ def sigma_table(directory: str | Path | None = None, settings: TrainingSettings 
             row[label] = float(np.std(np.concatenate(pooled))) * 1e6
         table[name] = row
     return table
+
+
+PAIRS_ALONG = (("lm", "stage"), ("nl1", "stage"), ("nl2", "stage"), ("lm", "nl2"), ("nl1", "nl2"))
+"""The (model, reference) pairs of :func:`errors_along`: each model against the simulator,
+and the derivative models against NL2, the study's machine."""
+
+
+def errors_along(u, directory: str | Path | None = None) -> dict:
+    r"""σ of each model's prediction error on the inputs ``u`` ``(..., N, 2)`` that a study
+    applied (e.g. ``result.u``, every iterate of every realization): for each pair
+    ``(model, reference)`` of :data:`PAIRS_ALONG`, the standard deviation over samples and
+    axes of ``model(u) − reference(u)`` per input, in micrometres, shaped like ``u``'s
+    leading axes (``"stage"`` is the noise-free simulator). The σ of :func:`sigma_table` is
+    the same statistic on identification-like trajectories; this one is on the study's own
+    inputs, where the derivatives are used."""
+    u = jnp.asarray(u)
+    flat = u.reshape(-1, *u.shape[-2:])
+    outputs = {name: jax.jit(jax.vmap(load_model(name, directory)))(flat) for name in MODELS}
+    outputs["stage"] = jax.jit(jax.vmap(simulator()))(flat)
+    return {f"{a} - {b}": np.asarray(jnp.std(outputs[a] - outputs[b], axis=(1, 2))).reshape(u.shape[:-2]) * 1e6
+            for a, b in PAIRS_ALONG}
 
 
 def train_models(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING,
