@@ -154,7 +154,7 @@ def _set_from_multipliers(rows: Rows, kept: Setup, warm_z, k):
         NA = rows.normals(idx, side, kept.norms)
         Y = solve_rows(kept, rows, jnp.maximum(idx, 0), jnp.where(used, side / kept.norms[jnp.maximum(idx, 0)], 0.0),
                         NA, count=jnp.sum(used))
-        S = NA @ Y  # (a 4-D gather of S from the Gram matrix cost 3.5 ms on the letter; this 1.4)
+        S = NA @ Y  # (cheaper on the letter than a 4-D gather of S from the Gram matrix)
         return NA, WorkingSet(idx, side, jnp.diagonal(S), factor(S, used), Y.T if kept.gram is None else None)
 
     NA, ws = build(idx, side, rows, kept)

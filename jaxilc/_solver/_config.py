@@ -28,16 +28,15 @@ class QPSolver:
             handed to the interior-point path); or any qpsolvers backend name
             (``"proxqp"``, ``"clarabel"``, ``"osqp"``, ...) for comparison.
         eps_abs, eps_rel: stopping tolerances. For ProxSuite and qpsolvers backends: on the
-            residuals of the (scaled) problem, default ``eps_abs = 1e-12`` (at N = 314,
-            1e-9 left a relative error of 3e-6 in Δu against Clarabel, 1e-12 leaves 2e-9).
+            residuals of the (scaled) problem, default ``eps_abs = 1e-12`` (the accuracy
+            the step needs: docs/benchmarks.md, "Why the solver defaults").
             For ``"active_set"``: a row counts as violated beyond
             ``eps_abs·(‖x‖ + |bound|)`` on unit-norm rows, default 1e-11; ``eps_rel`` unused.
         max_iter: iteration limit; reaching it is reported as ``QPStatus.MAX_ITER``.
         warm_start: start from the previous iteration's multipliers. For ``"active_set"``
             (default on) the previous active set is the starting guess, pruned to a dual
             feasible one: the answer does not depend on it. For ProxSuite (default off;
-            single box-free QPs only) it saved ~25% of the iterations on the tests'
-            problems but left errors of 1e-9 m in u where a cold start gives 1e-13.
+            single box-free QPs only) it saves iterations but costs accuracy.
         scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`,
             in :func:`solve_qp` itself; the solution is mapped back exactly). A kept set-up,
             bands or a working set need it off: they describe the QP as given.
@@ -45,8 +44,8 @@ class QPSolver:
             off for ``"active_set"``, which normalises its rows itself and whose linear
             algebra does not depend on the column scaling.
         proxsuite_preconditioner: let ProxSuite run its own Ruiz preconditioner too. Off
-            by default when ``scaling`` is on: the problem is already equilibrated and
-            ProxSuite's C++ pass cost more than the solve itself (≈80 ms at N = 314).
+            by default when ``scaling`` is on: the problem is already equilibrated, and
+            ProxSuite's own pass costs more than the solve.
         max_active: solvers inside XLA: slots of the hot-started active-set solve (default
             ``max(128, n/4)``, at most ``n``). By default a QP with more active rows is
             solved again on the interior-point path, with a slot for every row that can

@@ -29,8 +29,8 @@ def solve(problems, warms, cfg):
     """ProxSuite's dense API. One QP: ``solve()``, warm-started if asked (and box-free).
     A box-free batch: one ``BatchQP`` built in place and one ``solve_in_parallel`` call
     (which takes no initial guess: a batch starts cold). A batch with a box: one by one,
-    since ``BatchQP`` builds box-free QPs and copying QPs into a ``VectorQP`` cost more
-    than solving them (≈0.2 s per QP at N = 314). Returns ``(solution, status, iters)``
+    since ``BatchQP`` builds box-free QPs and copying QPs into a ``VectorQP`` costs more
+    than solving them. Returns ``(solution, status, iters)``
     per problem."""
     import proxsuite
 
