@@ -20,6 +20,7 @@ keep no output estimate), ``eta`` is 1 and ``qp_iterations`` 0.
 
 from __future__ import annotations
 
+import abc
 from typing import ClassVar, NamedTuple
 
 import equinox as eqx
@@ -59,8 +60,17 @@ class _Law(Policy):
         u0, y0 = self.check_start(u0, y0)
         return LawState(u0, y0, jnp.zeros((), jnp.int32))
 
+    @abc.abstractmethod
     def next_input(self, u: jax.Array, e: jax.Array) -> jax.Array:
-        raise NotImplementedError
+        """The law: the next input from the input ``u`` and the error ``e`` it left."""
+
+    def input(self, state: LawState) -> jax.Array:
+        """The input to apply in the next experiment, ``state.u``."""
+        return state.u
+
+    def first_input(self, u0) -> jax.Array:
+        """``u0`` itself: the law applies the user's first input as it is."""
+        return u0
 
     def learn(self, state: LawState, y: jax.Array, active) -> tuple[LawState, StepInfo]:
         """One step of the law (pure)."""
@@ -382,7 +392,12 @@ class ModelFreeILC(Policy):
                               jnp.ones(()), none_yet)
 
     def input(self, state: ModelFreeState) -> jax.Array:
+        """The input of the next experiment: the probe ``u + δ`` on a probing trial, else ``u``."""
         return jnp.where(state.probing, state.u + state.delta, state.u)
+
+    def first_input(self, u0) -> jax.Array:
+        """``u0`` itself."""
+        return u0
 
     def _probe_at(self, y):
         v = (self.problem.target - y) @ self.problem.Qa

@@ -214,14 +214,14 @@ class Policy(eqx.Module):
             status=keep(info.status, jnp.int32(Status.BAD_MEASUREMENT)),
             limit_excess=keep(info.limit_excess, self.problem.limit_excess(self.input(state))))
 
+    @abc.abstractmethod
     def input(self, state) -> jax.Array:
         """The input to apply in the next experiment."""
-        return state.u
 
+    @abc.abstractmethod
     def first_input(self, u0) -> jax.Array:
-        """The input to apply in the first experiment, from the user's ``u0`` (``u0`` itself
-        unless the policy says otherwise; :func:`jaxilc.run` applies it)."""
-        return u0
+        """The input to apply in the first experiment, from the user's ``u0``
+        (:func:`jaxilc.run` applies it)."""
 
     def check_input(self, u, name: str = "u0") -> jax.Array:
         """``u`` as float64 after checking its shape against the problem, against the
@@ -418,6 +418,10 @@ class SQPILC(Policy):
         return 0 if self.uncertainty is None else self.uncertainty.n_extra
 
     # -- policy ----------------------------------------------------------------------------
+    def input(self, state: ILCState) -> jax.Array:
+        """The input to apply in the next experiment, ``state.u``."""
+        return state.u
+
     def first_input(self, u0) -> jax.Array:
         r"""The first input to apply: with ``feasible_start`` (default) the input nearest
         ``u0`` that meets the v/a/j limits, :math:`\arg\min_u \|u - u_0\|_2` over them
