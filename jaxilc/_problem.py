@@ -52,9 +52,23 @@ def _weight_matrix(w: jax.Array, dim: int, name: str) -> jax.Array:
     return jnp.diag(w) if w.ndim == 1 else w
 
 
-def difference_matrix(n_samples: int, order: int, dt: float) -> np.ndarray:
-    r"""The ``(N - order, N)`` matrix :math:`D_n` of ``order``-th forward differences / dt^order."""
-    return np.diff(np.eye(n_samples), n=order, axis=0) / dt**order
+def difference_matrix(n_samples: int, order: int, dt: float) -> jax.Array:
+    r"""The ``(N - order, N)`` matrix :math:`D_n` of ``order``-th forward differences / dt^order.
+
+    Built from JAX operations, so that under ``jit`` it is computed in the program (and left
+    out where nothing reads it) instead of being captured as a constant: at N = 5000 the
+    limit rows' operators would be gigabytes of constants."""
+    return jnp.diff(jnp.eye(n_samples), n=order, axis=0) / dt**order
+
+
+def difference_adjoint(w: jax.Array, order: int, dt: float) -> jax.Array:
+    r""":math:`D_n^\top w` along axis 0 in :math:`O(N)`: ``w`` ``(N - order, …)`` to
+    ``(N, …)`` (each first difference's adjoint is minus the difference of ``w`` padded with
+    a zero at each end)."""
+    pad = [(1, 1)] + [(0, 0)] * (w.ndim - 1)
+    for _ in range(order):
+        w = -jnp.diff(jnp.pad(w, pad), axis=0)
+    return w / dt**order
 
 
 class TrackingProblem:
@@ -200,9 +214,9 @@ class TrackingProblem:
         r""":math:`\partial^n u`, shape ``(N - n, m_u)``."""
         return jnp.diff(u, n=order, axis=0) / self.dt**order
 
-    def difference_operator(self, order: int, n_inputs: int) -> np.ndarray:
+    def difference_operator(self, order: int, n_inputs: int) -> jax.Array:
         """``kron(D_order, I_{m_u})``: the difference on the flattened input."""
-        return np.kron(difference_matrix(self.n_samples, order, self.dt), np.eye(n_inputs))
+        return jnp.kron(difference_matrix(self.n_samples, order, self.dt), jnp.eye(n_inputs))
 
     def input_weight(self, n_inputs: int) -> jax.Array:
         """``Ra`` as an ``(m_u, m_u)`` matrix."""
@@ -223,13 +237,13 @@ class TrackingProblem:
         """
         Ra = self.input_weight(u.shape[1])
         g_acc = 2.0 * self.difference(u, 2) @ Ra
-        g_u = jnp.asarray(difference_matrix(self.n_samples, 2, self.dt)).T @ g_acc
+        g_u = difference_adjoint(g_acc, 2, self.dt)
         return g_u, 2.0 * (p - self.target) @ self.Qa
 
     def cost_hessian(self, n_inputs: int) -> tuple[jax.Array, jax.Array]:
         r"""Flat :math:`(\nabla^2_u J, \nabla^2_p J) = (2\,D_2^\top D_2 \otimes R_a,\; 2\, I_N \otimes Q_a)`."""
-        D2 = difference_matrix(self.n_samples, 2, self.dt)
-        R = 2.0 * jnp.kron(jnp.asarray(D2.T @ D2), self.input_weight(n_inputs))
+        D2tD2 = difference_adjoint(difference_matrix(self.n_samples, 2, self.dt), 2, self.dt)  # O(N^2), not N^3
+        R = 2.0 * jnp.kron(D2tD2, self.input_weight(n_inputs))
         Q = 2.0 * jnp.kron(jnp.eye(self.n_samples), self.Qa)
         return R, Q
 

@@ -78,7 +78,7 @@ def limit_rows(problem: TrackingProblem, u: jax.Array):
     N, m_u = u.shape
     blocks, lows, highs = [], [], []
     for order, lim in problem.limits():
-        G = jnp.asarray(problem.difference_operator(order, m_u))
+        G = problem.difference_operator(order, m_u)
         bound = jnp.broadcast_to(lim, (N - order, m_u)).ravel()
         d = problem.difference(u, order).ravel()  # = G @ vec(u), in O(N)
         blocks.append(G)

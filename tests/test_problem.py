@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import jaxilc
-from jaxilc._problem import difference_matrix
+from jaxilc._problem import difference_adjoint, difference_matrix
 
 
 def _random(shape, seed):
@@ -20,6 +20,13 @@ def test_difference_operators_match_finite_differences(linear_system):
         expected = np.diff(np.asarray(u), n=order, axis=0) / problem.dt**order
         np.testing.assert_allclose(D @ np.asarray(u).ravel(), expected.ravel(), rtol=1e-12)
         np.testing.assert_allclose(problem.difference(u, order), expected, rtol=1e-12)
+
+
+def test_difference_adjoint_is_the_transposed_matrix():
+    w = _random((17, 3), 5)
+    for order in (1, 2, 3):
+        D = np.asarray(difference_matrix(17 + order, order, 0.1))
+        np.testing.assert_allclose(difference_adjoint(w, order, 0.1), D.T @ np.asarray(w), rtol=1e-12, atol=1e-9)
 
 
 def test_difference_matrix_on_polynomials():
