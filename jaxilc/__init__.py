@@ -48,7 +48,6 @@ from jaxilc._solver import QPSolver as QPSolver
 from jaxilc._solver import QPStatus as QPStatus
 from jaxilc._solver import solve_qp as solve_qp
 from jaxilc._status import Status as Status
-from jaxilc._study import NOISE_STD as NOISE_STD
 from jaxilc._study import RMSSummary as RMSSummary
 from jaxilc._study import StudyResult as StudyResult
 from jaxilc._study import study as study
@@ -64,4 +63,26 @@ from jaxilc._tune import TuningObjective as TuningObjective
 from jaxilc._tune import tune as tune
 
 __version__ = _version("jaxilc")  # the one in pyproject.toml
+
+# the public names, by what a user does with them
+__all__ = [  # noqa: RUF022 (grouped by use, not sorted)
+    # the problem and the policies
+    "TrackingProblem", "Policy", "SQPILC", "ILCState", "StepInfo", "model_jacobian",
+    "GradientILC", "NormOptimalILC", "HeuristicILC", "ModelFreeILC", "LawState", "ModelFreeState",
+    "lifted_gain", "lifted_convergence", "frequency_condition",
+    # step sizes
+    "power_decay", "constant", "per_iteration",
+    # running: one run, a batched study, a sweep on disk, one experiment at a time
+    "run", "ILCResult", "Status", "RejectedStepsWarning",
+    "study", "StudyResult", "RMSSummary", "summarize",
+    "sweep", "SweepResult", "load_sweep", "InProcess", "DaskExecutor",
+    "save_state", "load_state", "SavedState",
+    # constraints that hold on the machine
+    "Uncertainty", "estimate_uncertainty",
+    # tuning by gradient through the loop
+    "tune", "TuningObjective", "TuneResult", "Evaluation",
+    # the QP underneath: its solver, and its pieces for those who build their own
+    "QPSolver", "QPStatus", "Path", "solve_qp", "QP", "QPSolution",
+    "build_condensed", "build_full", "ruiz_equilibrate", "unscale_solution",
+]
 del _version
