@@ -167,15 +167,17 @@ def _loop(args, parser) -> None:
 
 def _compile_cache(folder: str | None) -> None:
     """Keep XLA's compiled programs in ``folder`` (JAX's persistent compilation cache), so that
-    a second run of a command skips its compiles; ``"off"`` keeps none. Default: JAX's own
-    ``JAX_COMPILATION_CACHE_DIR`` where set, else ``~/.cache/jaxilc/xla``."""
+    a second run of a command skips its compiles; ``"off"`` keeps none. Default:
+    ``$JAXILC_COMPILE_CACHE`` (a folder or ``off``), else JAX's own
+    ``$JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/jaxilc/xla``."""
     import os
     from pathlib import Path
 
     import jax
 
     if folder is None:
-        folder = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(Path.home() / ".cache" / "jaxilc" / "xla")
+        folder = (os.environ.get("JAXILC_COMPILE_CACHE") or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+                  or str(Path.home() / ".cache" / "jaxilc" / "xla"))
     if folder != "off":
         jax.config.update("jax_compilation_cache_dir", folder)
 
@@ -184,8 +186,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="jaxilc", description="SQP-based iterative learning control in JAX")
     parser.add_argument("--compile-cache", metavar="DIR", default=None,
                         help="folder where XLA keeps the programs it compiles, so that a second run skips its "
-                        "compiles (most of a --quick run's time); default $JAX_COMPILATION_CACHE_DIR, else "
-                        "~/.cache/jaxilc/xla; 'off' keeps none")
+                        "compiles (most of a --quick run's time); default $JAXILC_COMPILE_CACHE (a folder or "
+                        "'off'), else $JAX_COMPILATION_CACHE_DIR, else ~/.cache/jaxilc/xla; 'off' keeps none")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="a nonlinear 2-axis plant learning a figure-eight; prints rms per iteration")
     demo.add_argument("--iterations", type=int, default=10, help="ILC iterations (default 10)")

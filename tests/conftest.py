@@ -11,6 +11,9 @@ os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 ).strip()
 
+# the commands the tests run keep no compiled programs in the user's cache folder
+os.environ["JAXILC_COMPILE_CACHE"] = "off"
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -128,6 +128,7 @@ def test_the_commands_compile_cache_is_jaxs_own_folder_ours_or_none(monkeypatch,
     import jax
 
     before = jax.config.jax_compilation_cache_dir
+    monkeypatch.delenv("JAXILC_COMPILE_CACHE")  # the suite's own "off"
     try:
         cli._compile_cache(str(tmp_path))
         assert jax.config.jax_compilation_cache_dir == str(tmp_path)
@@ -141,5 +142,11 @@ def test_the_commands_compile_cache_is_jaxs_own_folder_ours_or_none(monkeypatch,
         jax.config.update("jax_compilation_cache_dir", before)
         cli._compile_cache("off")
         assert jax.config.jax_compilation_cache_dir == before
+        monkeypatch.setenv("JAXILC_COMPILE_CACHE", "off")
+        cli._compile_cache(None)
+        assert jax.config.jax_compilation_cache_dir == before
+        monkeypatch.setenv("JAXILC_COMPILE_CACHE", str(tmp_path / "ours"))
+        cli._compile_cache(None)
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "ours")
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
