@@ -168,26 +168,25 @@ def _loop(args, parser) -> None:
 def _compile_cache(folder: str | None) -> None:
     """Keep XLA's compiled programs in ``folder`` (JAX's persistent compilation cache), so that
     a second run of a command skips its compiles; ``"off"`` keeps none. Default:
-    ``$JAXILC_COMPILE_CACHE`` (a folder or ``off``), else JAX's own
-    ``$JAX_COMPILATION_CACHE_DIR``, else ``~/.cache/jaxilc/xla``."""
+    ``$JAXILC_COMPILE_CACHE`` where set, else off (JAX's own ``$JAX_COMPILATION_CACHE_DIR``
+    still applies). Off by default: one test worker aborted inside JAX's cache write while
+    other processes wrote to the same folder."""
     import os
-    from pathlib import Path
 
     import jax
 
     if folder is None:
-        folder = (os.environ.get("JAXILC_COMPILE_CACHE") or os.environ.get("JAX_COMPILATION_CACHE_DIR")
-                  or str(Path.home() / ".cache" / "jaxilc" / "xla"))
+        folder = os.environ.get("JAXILC_COMPILE_CACHE") or "off"
     if folder != "off":
-        jax.config.update("jax_compilation_cache_dir", folder)
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(folder))
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="jaxilc", description="SQP-based iterative learning control in JAX")
     parser.add_argument("--compile-cache", metavar="DIR", default=None,
                         help="folder where XLA keeps the programs it compiles, so that a second run skips its "
-                        "compiles (most of a --quick run's time); default $JAXILC_COMPILE_CACHE (a folder or "
-                        "'off'), else $JAX_COMPILATION_CACHE_DIR, else ~/.cache/jaxilc/xla; 'off' keeps none")
+                        "compiles (more than half of a --quick run's time), e.g. ~/.cache/jaxilc/xla; default "
+                        "$JAXILC_COMPILE_CACHE, else off")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="a nonlinear 2-axis plant learning a figure-eight; prints rms per iteration")
     demo.add_argument("--iterations", type=int, default=10, help="ILC iterations (default 10)")

@@ -124,26 +124,18 @@ def test_findings_follow_the_figures():
     assert stage.findings(two_earlier, finals, spreads, grid)[2]["reproduced"] is True
 
 
-def test_the_commands_compile_cache_is_jaxs_own_folder_ours_or_none(monkeypatch, tmp_path):
+def test_the_commands_compile_cache_is_the_folder_given_or_off(monkeypatch, tmp_path):
     import jax
 
     before = jax.config.jax_compilation_cache_dir
     monkeypatch.delenv("JAXILC_COMPILE_CACHE")  # the suite's own "off"
     try:
+        cli._compile_cache(None)  # off by default
+        assert jax.config.jax_compilation_cache_dir == before
         cli._compile_cache(str(tmp_path))
         assert jax.config.jax_compilation_cache_dir == str(tmp_path)
-        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
-        cli._compile_cache(None)
-        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "jax")
-        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
-        monkeypatch.setenv("HOME", str(tmp_path))
-        cli._compile_cache(None)
-        assert jax.config.jax_compilation_cache_dir == str(tmp_path / ".cache" / "jaxilc" / "xla")
         jax.config.update("jax_compilation_cache_dir", before)
         cli._compile_cache("off")
-        assert jax.config.jax_compilation_cache_dir == before
-        monkeypatch.setenv("JAXILC_COMPILE_CACHE", "off")
-        cli._compile_cache(None)
         assert jax.config.jax_compilation_cache_dir == before
         monkeypatch.setenv("JAXILC_COMPILE_CACHE", str(tmp_path / "ours"))
         cli._compile_cache(None)
