@@ -70,7 +70,7 @@ def along_a_run(policy, plant, u0, count, noise=NOISE, seed=0):
 # -- other stacks on the same QPs ------------------------------------------------------------
 
 def _np(qp):
-    return jaxilc.QP(*(np.array(a, dtype=np.float64) for a in qp))  # writable copies
+    return jaxilc.qp.QP(*(np.array(a, dtype=np.float64) for a in qp))  # writable copies
 
 
 def casadi_osqp(policy, state, y, repeats):
@@ -196,17 +196,19 @@ def jaxilc_split(policy, state, y, repeats):
 
     def build(s, y):
         qp, _ = policy.build_subproblem(s, y)
-        return qp, (s.kept.setup if s.kept is not None else setup(qp, bands))
+        solver = s.solver
+        if solver is not None and solver.setup is None:  # set up here, as the solve would
+            solver = solver._replace(setup=setup(qp, bands))
+        return qp, solver
 
     build = jax.jit(build)
     t_build = median_time(lambda: build(state, y), repeats)
-    qp, kept_setup = build(state, y)
+    qp, solver_state = build(state, y)
     warm = policy._warm(state, state.u.size)
-    start = state.working_set if kept is not None else None
-    solve = jax.jit(lambda qp, w, k, s: solve_qp_from(qp, policy.solver, w, kept=k, bands=bands, start=s)[:3])
-    t_solve = median_time(lambda: solve(qp, warm, kept_setup, start), repeats)
+    solve = jax.jit(lambda qp, w, s: solve_qp_from(qp, policy.solver, w, state=s, bands=bands)[:3])
+    t_solve = median_time(lambda: solve(qp, warm, solver_state), repeats)
     t_step = median_time(lambda: policy.step(state, y), repeats)
-    sol, status, iters = solve(qp, warm, kept_setup, start)
+    sol, status, iters = solve(qp, warm, solver_state)
     active = int(np.sum(np.abs(np.concatenate([np.asarray(sol.z), np.asarray(sol.z_box)])) > 0))
     return {"step": t_step, "jac": t_jac, "build": t_build, "solve": t_solve, "iters": int(iters),
                 "status": int(status), "active": active, "qp": _np(qp), "x": np.asarray(sol.x)}

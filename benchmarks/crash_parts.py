@@ -33,7 +33,7 @@ def main():
                            constant_jacobian=True, step_size=jaxilc.power_decay(1.0, 0.5), feasible_start=False)
     u0 = stage.initial_input("constant_velocity")
     state, y = along_a_run(policy, stage.load_model("nl2"), u0, args.iteration, noise=stage.FULL.noise_std)[-1]
-    qp, kept, bands = policy.build_subproblem(state, y)[0], state.kept.setup, policy._bands(u0.shape[1])
+    qp, kept, bands = policy.build_subproblem(state, y)[0], state.solver.setup, policy._bands(u0.shape[1])
     n = qp.q.shape[0]
     ms = lambda f: f"{1e3 * median_time(f, args.repeats):.1f}"
 

@@ -54,7 +54,7 @@ def working_sets(steps=8):
             state, info = step(state, y)
             jax.block_until_ready(state.u)
             ms = (time.perf_counter() - t0) * 1e3  # step 1 includes the compile
-            ws = state.working_set
+            ws = state.solver.working_set
             now = {int(r): int(side) for r, side in zip(np.asarray(ws.idx), np.asarray(ws.side)) if r >= 0}
             same = sum(last.get(r) == side for r, side in now.items())
             other = sum(r in last and last[r] != side for r, side in now.items())

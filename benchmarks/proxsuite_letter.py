@@ -5,7 +5,7 @@ Run: ``python benchmarks/proxsuite_letter.py [--qps K] [--model nl1|lm]``
 The letter (``jaxilc.stage.problem()``), NL2 as the machine, the model's derivatives, the
 study's regime (η0 = 0.3, c = 0.5, 5 µm), the first ``K`` QPs from the constant-velocity
 start (the same QPs as ``bench_qp.py``'s "NL1, constant velocity"), each solved cold
-through ``jaxilc.solve_qp`` (the path a policy with ``solver=`` takes) with
+through ``jaxilc.qp.solve_qp`` (the path a policy with ``solver=`` takes) with
 ``QPSolver("proxsuite")``'s defaults (Ruiz scaling in JAX, eps 1e-12), with eps 1e-9, and
 as ``bench_qp.py`` calls it (no scaling in JAX, ProxSuite's own preconditioner, eps 1e-9);
 the error is the largest relative difference in x from Clarabel at 1e-12 (from the
@@ -46,12 +46,12 @@ def main():
         ref, against = clarabel(qp), "Clarabel"
         qp = jax.tree_util.tree_map(jnp.asarray, qp)
         if ref is None:  # Clarabel stopped short of 1e-12: the active-set solver, exact to round-off
-            ref, against = np.asarray(jaxilc.solve_qp(qp, jaxilc.QPSolver("active_set", max_active=qp.q.shape[0]))[0].x), "active set"
+            ref, against = np.asarray(jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("active_set", max_active=qp.q.shape[0]))[0].x), "active set"
         for label, cfg in SETTINGS.items():
             if i == 0:
-                jaxilc.solve_qp(qp, cfg)  # compile
+                jaxilc.qp.solve_qp(qp, cfg)  # compile
             start = time.perf_counter()
-            sol, status, iters = jaxilc.solve_qp(qp, cfg)
+            sol, status, iters = jaxilc.qp.solve_qp(qp, cfg)
             x = np.asarray(sol.x)
             seconds = time.perf_counter() - start
             err = np.abs(x - ref).max() / np.abs(ref).max()

@@ -86,7 +86,7 @@ def step_times(policy, plant, u0, count, repeats):
         t = median_time(lambda s=state, y=y: policy.step(s, y), repeats)
         _, info = policy.step(state, y)
         qp, _ = policy.build_subproblem(state, y)
-        out.append((t, int(info.status), int(info.qp_path), jaxilc.QP(*(np.array(a) for a in qp)),
+        out.append((t, int(info.status), int(info.qp_path), jaxilc.qp.QP(*(np.array(a) for a in qp)),
                     np.asarray(info.du).ravel(), state, y))
     return out
 

@@ -47,7 +47,7 @@ def parts(policy, plant, u0, count, repeats):
         t_step = median_time(lambda s=state, y=y: step(s, y), repeats)
         _, info = step(state, y)
         qp = build(policy, state, y)
-        kept = state.kept.setup if state.kept is not None and state.kept.setup is not None else None
+        kept = state.solver.setup if state.solver is not None else None
         t_jac = 0.0 if state.kept is not None else median_time(lambda s=state: jac(policy, s.u), repeats)
         t_build = median_time(lambda s=state, y=y: build(policy, s, y), repeats)
         t_setup = 0.0 if kept is not None else median_time(lambda q=qp: set_up(q), repeats)

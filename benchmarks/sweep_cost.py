@@ -102,7 +102,7 @@ def bench(folder, policy, plant, u0, cs, R, K, repeats) -> str:
     for workers in (1, 2):
         with LocalCluster(n_workers=workers, threads_per_worker=1, dashboard_address=None) as cluster, \
                 Client(cluster) as client:
-            seconds, out = timed(lambda c=client: sweep(jaxilc.DaskExecutor(c)))
+            seconds, out = timed(lambda c=client: sweep(jaxilc.executors.DaskExecutor(c)))
         same = all(np.array_equal(out.result[k], res.result[k]) for k in res.result)
         dask.append(f"{seconds:6.1f}{'' if same else ' (bits differ!)'}")
     return (f"{first_study:6.1f} / {med_study:5.2f} {first_sweep:6.1f} / {med_sweep:5.2f} "

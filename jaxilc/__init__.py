@@ -11,6 +11,8 @@ jax.config.update("jax_enable_x64", True)
 
 from importlib.metadata import version as _version
 
+from jaxilc import executors as executors
+from jaxilc import qp as qp
 from jaxilc._classic import GradientILC as GradientILC
 from jaxilc._classic import HeuristicILC as HeuristicILC
 from jaxilc._classic import LawState as LawState
@@ -29,12 +31,6 @@ from jaxilc._policy import Policy as Policy
 from jaxilc._policy import StepInfo as StepInfo
 from jaxilc._policy import model_jacobian as model_jacobian
 from jaxilc._problem import TrackingProblem as TrackingProblem
-from jaxilc._qp import QP as QP
-from jaxilc._qp import QPSolution as QPSolution
-from jaxilc._qp import build_condensed as build_condensed
-from jaxilc._qp import build_full as build_full
-from jaxilc._qp import ruiz_equilibrate as ruiz_equilibrate
-from jaxilc._qp import unscale_solution as unscale_solution
 from jaxilc._robust import Uncertainty as Uncertainty
 from jaxilc._robust import estimate_uncertainty as estimate_uncertainty
 from jaxilc._run import ILCResult as ILCResult
@@ -45,15 +41,11 @@ from jaxilc._schedules import per_iteration as per_iteration
 from jaxilc._schedules import power_decay as power_decay
 from jaxilc._solver import Path as Path
 from jaxilc._solver import QPSolver as QPSolver
-from jaxilc._solver import QPStatus as QPStatus
-from jaxilc._solver import solve_qp as solve_qp
 from jaxilc._status import Status as Status
 from jaxilc._study import RMSSummary as RMSSummary
 from jaxilc._study import StudyResult as StudyResult
 from jaxilc._study import study as study
 from jaxilc._study import summarize as summarize
-from jaxilc._sweep import DaskExecutor as DaskExecutor
-from jaxilc._sweep import InProcess as InProcess
 from jaxilc._sweep import SweepResult as SweepResult
 from jaxilc._sweep import load_sweep as load_sweep
 from jaxilc._sweep import sweep as sweep
@@ -75,14 +67,13 @@ __all__ = [  # noqa: RUF022 (grouped by use, not sorted)
     # running: one run, a batched study, a sweep on disk, one experiment at a time
     "run", "ILCResult", "Status", "RejectedStepsWarning",
     "study", "StudyResult", "RMSSummary", "summarize",
-    "sweep", "SweepResult", "load_sweep", "InProcess", "DaskExecutor",
+    "sweep", "SweepResult", "load_sweep", "executors",
     "save_state", "load_state", "SavedState",
     # constraints that hold on the machine
     "Uncertainty", "estimate_uncertainty",
     # tuning by gradient through the loop
     "tune", "TuningObjective", "TuneResult", "Evaluation",
-    # the QP underneath: its solver, and its pieces for those who build their own
-    "QPSolver", "QPStatus", "Path", "solve_qp", "QP", "QPSolution",
-    "build_condensed", "build_full", "ruiz_equilibrate", "unscale_solution",
+    # the QP solver's settings and which path solved a QP; the QP itself in jaxilc.qp
+    "QPSolver", "Path", "qp",
 ]
 del _version

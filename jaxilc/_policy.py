@@ -32,7 +32,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from jaxilc import _linalg
+from jaxilc import _linalg, _trees
 from jaxilc._checks import as_array, as_trajectory, check_nonnegative, check_shape, is_concrete
 from jaxilc._problem import TrackingProblem
 from jaxilc._qp import (
@@ -47,17 +47,7 @@ from jaxilc._qp import (
 )
 from jaxilc._robust import Uncertainty, robust_output_rows
 from jaxilc._schedules import Schedule, as_schedule, power_decay
-from jaxilc._solver import (
-    Bands,
-    QPSolver,
-    Setup,
-    WorkingSet,
-    as_solver,
-    empty_working_set,
-    setup,
-    slots,
-    solve_qp_from,
-)
+from jaxilc._solver import Bands, QPSolver, as_solver, solve_qp, solve_qp_from
 from jaxilc._status import Status
 
 Plant = Callable[[jax.Array], jax.Array]
@@ -65,22 +55,19 @@ Plant = Callable[[jax.Array], jax.Array]
 
 class KeptQP(NamedTuple):
     r"""What a constant Jacobian fixes for a whole run: ``F``, the condensed Hessian
-    :math:`P = R + F^\top Q F`, the rows ``C`` and, for the active-set backend, its
-    ``Setup`` (:math:`P^{-1}`, row norms). Only ``q`` and the bounds change between QPs."""
+    :math:`P = R + F^\top Q F` and the rows ``C``. Only ``q`` and the bounds change between
+    QPs."""
 
     F: jax.Array
     P: jax.Array
     C: jax.Array
-    setup: Setup | None
 
 
 class ILCState(NamedTuple):
     """Policy state: ``u`` ``(N, m_u)``, ``p`` ``(N, m)``, multipliers, steps taken ``k``;
-    ``kept`` is the QP data a constant Jacobian fixes (``None`` when it changes),
-    ``working_set`` the last QP's final active set and factor, which starts the next QP when
-    a solver inside XLA solves with a kept set-up (``None`` otherwise), and ``moved`` the
-    number of limit rows that entered or left the active set at the last step (the
-    ``"auto"`` solver's choice of path)."""
+    ``kept`` is the QP data a constant Jacobian fixes (``None`` when it changes), and
+    ``solver`` the QP backend's own state (:meth:`QPSolver.init`: for the solvers inside
+    XLA a factorisation kept for the run and the last active set; opaque to the policy)."""
 
     u: jax.Array
     p: jax.Array
@@ -88,8 +75,7 @@ class ILCState(NamedTuple):
     sigma: jax.Array
     k: jax.Array
     kept: KeptQP | None = None
-    working_set: WorkingSet | None = None
-    moved: jax.Array | None = None
+    solver: object = None
 
 
 class StepInfo(NamedTuple):
@@ -252,7 +238,7 @@ class Policy(eqx.Module):
     def step(self, state, y) -> tuple[object, StepInfo]:
         """One update from measurement ``y`` of ``input(state)`` (jitted)."""
         changed, info = _update_jit(self, state, self._check_measurement(y, state))
-        return jax.tree.map(lambda a, b: b if a is None else a, changed, state, is_leaf=lambda a: a is None), info
+        return _trees.restore(changed, state), info
 
     def _check_measurement(self, y, state) -> jax.Array:
         if state is None or not hasattr(state, "u"):
@@ -268,7 +254,7 @@ def _update_jit(policy, state, y):
     # the leaves the update passes through (a kept QP set-up) go in but not out: returning
     # them would copy them every step
     new, info = policy.update(state, y)
-    return jax.tree.map(lambda a, b: None if a is b else a, new, state), info
+    return _trees.changed(new, state), info
 
 
 class SQPILC(Policy):
@@ -447,22 +433,15 @@ class SQPILC(Policy):
                 warnings.warn(f"u0 is {excess:.3g} (relative) over a v/a/j limit: apply "
                               "policy.first_input(u0) before the first experiment so that every input "
                               "meets the limits", stacklevel=2)
-        kept = self._keep(u0) if self.constant_jacobian else None
-        n_rows = self._n_rows(u0.shape[1])
-        working_set = None
-        if kept is not None and kept.setup is not None:
-            n_x = u0.size + self._n_extra
-            k = slots(n_x, n_rows + n_x, self.solver.max_active)
-            working_set = empty_working_set(k, None if kept.setup.gram is not None else n_x)
+        kept, qp = self._keep(u0) if self.constant_jacobian else (None, None)
         return ILCState(
             u=u0,
             p=y0,
             lam=jnp.zeros(y0.size),
-            sigma=jnp.zeros(n_rows),
+            sigma=jnp.zeros(self._n_rows(u0.shape[1])),
             k=jnp.zeros((), jnp.int32),
             kept=kept,
-            working_set=working_set,
-            moved=jnp.zeros((), jnp.int32),
+            solver=self.solver.init(qp, self._bands(u0.shape[1]) if qp is not None else None),
         )
 
     def _warn_near_boundary(self, y0):
@@ -477,15 +456,16 @@ class SQPILC(Policy):
     def _jacobian_at(self, u: jax.Array) -> jax.Array:
         return jacobian_at(self.model, self.jacobian, u)
 
-    def _keep(self, u0: jax.Array) -> KeptQP:
+    def _keep(self, u0: jax.Array) -> tuple[KeptQP, QP | None]:
+        """What a constant Jacobian fixes, and a condensed QP with its ``P`` and rows (for
+        the solver's state; ``None`` for the full form)."""
         F = self._jacobian_at(u0)
         R, _ = self.problem.cost_hessian(u0.shape[1])
         if self.formulation == "full":
-            return KeptQP(F, None, None, None)
+            return KeptQP(F, None, None), None
         qp = build_condensed(self.problem, u0, self.problem.target, self.problem.target, F, R,
                              self._output_rows(F, self.problem.target, 1.0))
-        direct = self.solver.in_xla and not self.solver.scaling
-        return KeptQP(F, qp.P, qp.C, setup(qp, self._bands(u0.shape[1]), gram=True) if direct else None)
+        return KeptQP(F, qp.P, qp.C), qp
 
     def _bands(self, m_u: int) -> Bands:
         """The condensed QP's leading rows: the v/a/j difference operators."""
@@ -538,42 +518,36 @@ class SQPILC(Policy):
         self, state: ILCState, y: jax.Array, solver=None, active=None
     ) -> tuple[Step, jax.Array, jax.Array]:
         """The QP step ``(Δu, Δp, λ*, σ*)`` at ``state`` for measurement ``y``, with status
-        and solver iterations; ``solver`` overrides the policy's (e.g. to compare backends);
-        where ``active`` is False no QP is solved (a converged member of a batch)."""
+        and solver iterations; ``solver`` overrides the policy's (e.g. to compare backends;
+        it solves from a fresh state of its own); where ``active`` is False no QP is solved
+        (a converged member of a batch)."""
         step, status, iters, _, _ = self._solve_subproblem(state, y, solver, active)
         return step, status, iters
 
     def _solve_subproblem(self, state, y, solver=None, active=None):
+        own = solver is None or as_solver(solver) == self.solver
         solver = self.solver if solver is None else as_solver(solver)
         if solver.in_xla and self.formulation == "full":
             raise ValueError(f"solver {solver.backend!r} cannot solve the full form (singular P)")
         u, p = state.u, state.p
         qp, F = self.build_subproblem(state, y)
-        warm = self._warm(state, u.size)
-        working_set = None
-        if solver.in_xla and not solver.scaling:
-            kept = None if state.kept is None else state.kept.setup
-            start = state.working_set if kept is not None and solver.warm_start else None
-            sol, status, iters, working_set, path = solve_qp_from(
-                qp, solver, warm, kept=kept, bands=self._bands(u.shape[1]), active=active, start=start,
-                moved=state.moved,
-            )
-            working_set = working_set if start is not None else state.working_set
-        else:
-            sol, status, iters, _, path = solve_qp_from(qp, solver, warm, active=active)
+        bands = self._bands(u.shape[1]) if solver.in_xla and not solver.scaling else None
+        sol, status, iters, solver_state, path = solve_qp_from(
+            qp, solver, self._warm(state, u.size), state=state.solver if own else None, bands=bands, active=active)
+        solver_state = solver_state if own else state.solver
         if self.formulation == "condensed":
             step = step_from_condensed(self.problem, sol, u, p, y, F, self._output_blocks)
             if self.uncertainty is not None:
                 status = jnp.where(status == Status.PRIMAL_INFEASIBLE, jnp.int32(Status.ROBUST_INFEASIBLE), status)
         else:
             step = step_from_full(self.problem, sol, u.size)
-        return step, status, iters, working_set, path
+        return step, status, iters, solver_state, path
 
     def learn(self, state: ILCState, y: jax.Array, active) -> tuple[ILCState, StepInfo]:
         """One SQP-ILC update (pure); a rejected step leaves the state as it was."""
-        step, status, iters, working_set, path = self._solve_subproblem(state, y, active=active)
+        step, status, iters, solver_state, path = self._solve_subproblem(state, y, active=active)
         ok = status == Status.SOLVED
-        keep = lambda a, b: jnp.where(ok, a, b)
+        keep = lambda a, b: a if a is b else jnp.where(ok, a, b)  # a leaf passed through stays itself
         du, dp = keep(step.du, 0.0), keep(step.dp, 0.0)
         eta = jnp.asarray(self.step_size(state.k + 1), jnp.float64)
         state = ILCState(
@@ -583,8 +557,7 @@ class SQPILC(Policy):
             sigma=keep(step.sigma, state.sigma),
             k=state.k + ok.astype(state.k.dtype),
             kept=state.kept,
-            working_set=jax.tree.map(keep, working_set, state.working_set),
-            moved=keep(_moved_rows(state.sigma, step.sigma), state.moved),
+            solver=jax.tree.map(keep, solver_state, state.solver),
         )
         norm = jnp.sqrt(jnp.sum(du**2) + jnp.sum(dp**2))
         return state, StepInfo(du, dp, norm, eta, status, iters, path, self.problem.limit_excess(state.u))
@@ -602,13 +575,5 @@ def project_onto_limits(problem: TrackingProblem, u: jax.Array) -> jax.Array:
     bands = Bands(tuple(order for order, _ in problem.limits()), u.shape[1], problem.dt)
     # one active-set loop with a slot for every row (the projection runs once a run: the
     # hot path's two loops and interior-point start would cost more to compile than they save)
-    sol, status, _, _, _ = solve_qp_from(qp, QPSolver("active_set", max_active=n), bands=bands)
+    sol, status, _ = solve_qp(qp, QPSolver("active_set", max_active=n), bands=bands)
     return u + jnp.where(status == Status.SOLVED, sol.x.reshape(u.shape), 0.0)
-
-
-def _moved_rows(before: jax.Array, after: jax.Array) -> jax.Array:
-    """How many rows are active (nonzero multiplier) in one of ``before``, ``after`` only."""
-    def active(z):
-        return jnp.abs(z) > 1e-9 * jnp.max(jnp.abs(z), initial=0.0)
-
-    return jnp.sum(active(before) != active(after)).astype(jnp.int32)

@@ -1,4 +1,4 @@
-"""What one ILC step reports: the QP's outcome (:class:`~jaxilc.QPStatus`, the same codes)
+"""What one ILC step reports: the QP's outcome (:class:`~jaxilc.qp.QPStatus`, the same codes)
 and, on top of it, the loop's own outcomes, each with a message for people."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from jaxilc._solver._status import QPStatus
 class Status(enum.IntEnum):
     """Per-iteration status codes reported by a policy's step and by :func:`jaxilc.run`;
     ``Status(code).message`` says what happened and what it means for the step. The first
-    five are the :class:`~jaxilc.QPStatus` codes of the step's QP (a policy that solves no QP
+    five are the :class:`~jaxilc.qp.QPStatus` codes of the step's QP (a policy that solves no QP
     reports ``SOLVED`` for a step taken); the others are the loop's."""
 
     SOLVED = QPStatus.SOLVED  #: QP solved, step taken

@@ -7,10 +7,24 @@ import pytest
 
 import jaxilc
 from jaxilc._qp import build_condensed
-from jaxilc._solver import Bands, _proxsuite, setup
+from jaxilc._solver import Bands, InsideState, _proxsuite, setup, solve_qp_from
 
 CLARABEL = jaxilc.QPSolver(backend="clarabel", eps_abs=1e-11)
 AS = jaxilc.QPSolver("active_set")
+
+
+def kept_state(kept, working_set=None):
+    """The active-set backend's state with the set-up ``kept`` (and a working set to start from)."""
+    return InsideState(kept, working_set, jnp.zeros((), jnp.int32))
+
+
+def from_working_set(kept):
+    """A jitted solve from the working set ``ws``: ``(solution, status, iterations, next working set)``."""
+    def solve(qp, ws):
+        sol, status, iters, state, _ = solve_qp_from(qp, AS, state=kept_state(kept, ws))
+        return sol, status, iters, state.working_set
+
+    return jax.jit(solve)
 
 
 def random_qp(seed, n=30, m=45, n_eq=2, box=True, scale=10.0):
@@ -19,7 +33,7 @@ def random_qp(seed, n=30, m=45, n_eq=2, box=True, scale=10.0):
     lo, hi = -np.ones(m), np.ones(m)
     hi[::4] = np.inf
     lo[1::5] = -np.inf
-    return jaxilc.QP(
+    return jaxilc.qp.QP(
         P=jnp.asarray(M @ M.T + 0.1 * np.eye(n)), q=jnp.asarray(scale * rng.standard_normal(n)),
         A=jnp.asarray(rng.standard_normal((n_eq, n))), b=jnp.asarray(rng.standard_normal(n_eq)),
         C=jnp.asarray(rng.standard_normal((m, n))), l=jnp.asarray(lo), u=jnp.asarray(hi),
@@ -44,8 +58,8 @@ def kkt_residuals(qp, sol):
 @pytest.mark.parametrize("seed", range(4))
 def test_random_qps_match_clarabel_and_satisfy_kkt(seed):
     qp = random_qp(seed, box=seed % 2 == 0, n_eq=seed % 3)
-    ref, st_ref, _ = jaxilc.solve_qp(qp, CLARABEL)
-    sol, status, iters = jaxilc.solve_qp(qp, "active_set")
+    ref, st_ref, _ = jaxilc.qp.solve_qp(qp, CLARABEL)
+    sol, status, iters = jaxilc.qp.solve_qp(qp, "active_set")
     assert int(st_ref) == int(status) == jaxilc.Status.SOLVED and int(iters) > 0
     np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
     stat, prim, wrong_sign, comp = kkt_residuals(qp, sol)
@@ -60,34 +74,34 @@ def test_semidefinite_qps_by_proximal_iterations(rank):
     qp = random_qp(11, n_eq=1, box=True)
     M = np.random.default_rng(12).standard_normal((30, rank))
     qp = qp._replace(P=jnp.asarray(M @ M.T), ub=jnp.full(30, 0.4))
-    sol, status, _ = jaxilc.solve_qp(qp, "active_set")
+    sol, status, _ = jaxilc.qp.solve_qp(qp, "active_set")
     assert int(status) == jaxilc.Status.SOLVED
     stat, prim, wrong_sign, comp = kkt_residuals(qp, sol)
     assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-10
     if rank:  # (ProxSuite and Clarabel both fail on the LP)
-        ref, st_ref, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-10))
+        ref, st_ref, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-10))
         assert int(st_ref) == 0
         np.testing.assert_allclose(0.5 * sol.x @ qp.P @ sol.x + qp.q @ sol.x,
                                    0.5 * ref.x @ qp.P @ ref.x + qp.q @ ref.x, rtol=1e-9)
     free = qp._replace(C=qp.C[:0], l=qp.l[:0], u=qp.u[:0], lb=jnp.full(30, -jnp.inf), ub=jnp.full(30, jnp.inf))
-    _, status, _ = jaxilc.solve_qp(free, "active_set")
+    _, status, _ = jaxilc.qp.solve_qp(free, "active_set")
     assert int(status) != jaxilc.Status.SOLVED
 
 
 def test_hot_start_changes_the_path_not_the_answer():
     qp = random_qp(7)
-    cold, _, it_cold = jaxilc.solve_qp(qp, "active_set")
+    cold, _, it_cold = jaxilc.qp.solve_qp(qp, "active_set")
     rng = np.random.default_rng(0)
     guesses = {
         "the answer": cold,
-        "random signs": jaxilc.QPSolution(*(jnp.asarray(rng.standard_normal(a.shape)) for a in cold)),
+        "random signs": jaxilc.qp.QPSolution(*(jnp.asarray(rng.standard_normal(a.shape)) for a in cold)),
         "flipped": jax.tree_util.tree_map(lambda a: -a, cold),
     }
     for name, warm in guesses.items():
-        sol, status, _iters = jaxilc.solve_qp(qp, "active_set", warm)
+        sol, status, _iters = jaxilc.qp.solve_qp(qp, "active_set", warm)
         assert int(status) == jaxilc.Status.SOLVED, name
         np.testing.assert_allclose(sol.x, cold.x, rtol=1e-9, atol=1e-10, err_msg=name)
-    _, _, it_hot = jaxilc.solve_qp(qp, "active_set", cold)
+    _, _, it_hot = jaxilc.qp.solve_qp(qp, "active_set", cold)
     assert int(it_hot) == 0 < int(it_cold)
 
 
@@ -95,20 +109,20 @@ def test_a_large_active_set_and_too_few_slots():
     """98 active rows: solved with the default slots, reported (never cut short) with 64."""
     qp = random_qp(1, n=100, m=300, n_eq=0, box=False, scale=100.0)
     qp = qp._replace(l=jnp.full(300, -0.1), u=jnp.full(300, 0.1))
-    ref, _, _ = jaxilc.solve_qp(qp, CLARABEL)
-    sol, status, _ = jaxilc.solve_qp(qp, "active_set")
+    ref, _, _ = jaxilc.qp.solve_qp(qp, CLARABEL)
+    sol, status, _ = jaxilc.qp.solve_qp(qp, "active_set")
     assert np.sum(np.abs(np.asarray(sol.z)) > 0) > 64
     assert int(status) == jaxilc.Status.SOLVED
     np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
-    _, status, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("active_set", max_active=64))
+    _, status, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("active_set", max_active=64))
     assert int(status) == jaxilc.Status.SOLVER_ERROR
     # started from the answer's multipliers (the set-up solves for the rows a chunk at a
     # time), alone and in a batch beside a cold start: no iteration, the same answer
-    hot, status, iters = jaxilc.solve_qp(qp, "active_set", sol)
+    hot, status, iters = jaxilc.qp.solve_qp(qp, "active_set", sol)
     assert int(status) == jaxilc.Status.SOLVED and int(iters) == 0
     np.testing.assert_allclose(hot.x, sol.x, rtol=1e-9, atol=1e-12)
     warm = jax.tree_util.tree_map(lambda a: jnp.stack([a, jnp.zeros_like(a)]), sol)
-    batch, status, iters = jax.vmap(lambda w: jaxilc.solve_qp(qp, "active_set", w))(warm)
+    batch, status, iters = jax.vmap(lambda w: jaxilc.qp.solve_qp(qp, "active_set", w))(warm)
     assert np.all(np.asarray(status) == jaxilc.Status.SOLVED) and int(iters[0]) == 0 < int(iters[1])
     np.testing.assert_allclose(batch.x, np.stack([sol.x, sol.x]), rtol=1e-9, atol=1e-12)
 
@@ -123,7 +137,7 @@ def test_failures_are_reported():
         "iteration limit": (qp, jaxilc.QPSolver("active_set", max_iter=1), jaxilc.Status.MAX_ITER),
     }
     for name, (q, solver, expected) in cases.items():
-        _, status, _ = jaxilc.solve_qp(q, solver)
+        _, status, _ = jaxilc.qp.solve_qp(q, solver)
         assert int(status) == expected, name
 
 
@@ -131,14 +145,14 @@ def test_vmap_equals_a_loop_and_a_failure_stays_in_its_member():
     qps = [random_qp(s, n_eq=0) for s in (3, 4, 5)]
     qps[1] = qps[1]._replace(l=qps[1].l.at[0].set(5.0), u=qps[1].u.at[0].set(4.0))  # infeasible
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *qps)
-    batch, status, iters = jax.jit(jax.vmap(lambda q: jaxilc.solve_qp(q, "active_set")))(stacked)
+    batch, status, iters = jax.jit(jax.vmap(lambda q: jaxilc.qp.solve_qp(q, "active_set")))(stacked)
     assert list(np.asarray(status)) == [0, jaxilc.Status.PRIMAL_INFEASIBLE, 0]
     for i in (0, 2):
-        single, _, it = jaxilc.solve_qp(qps[i], "active_set")
+        single, _, it = jaxilc.qp.solve_qp(qps[i], "active_set")
         np.testing.assert_allclose(batch.x[i], single.x, rtol=1e-12, atol=1e-14)
         assert int(iters[i]) == int(it)
     # a member that is not active costs no iteration
-    _, _, it = jax.vmap(lambda q, a: jaxilc.solve_qp(q, "active_set", active=a))(
+    _, _, it = jax.vmap(lambda q, a: jaxilc.qp.solve_qp(q, "active_set", active=a))(
         stacked, jnp.array([True, False, True]))
     assert int(it[1]) == 0 and int(it[0]) > 0
 
@@ -158,15 +172,15 @@ def test_host_backend_failure_isolated_to_its_member(monkeypatch):
     monkeypatch.setattr(_proxsuite, "solve", flaky)
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *qps)
     solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-10, scaling=False)  # the bad member is known by its raw q
-    sol, status, _ = jax.vmap(lambda q: jaxilc.solve_qp(q, solver))(stacked)
+    sol, status, _ = jax.vmap(lambda q: jaxilc.qp.solve_qp(q, solver))(stacked)
     assert list(np.asarray(status)) == [0, jaxilc.Status.SOLVER_ERROR, 0]
     assert np.all(np.isfinite(np.asarray(sol.x[0]))) and np.all(np.isfinite(np.asarray(sol.x[2])))
 
 
 def test_every_status_has_a_message():
-    for status in [*jaxilc.QPStatus, *jaxilc.Status]:
+    for status in [*jaxilc.qp.QPStatus, *jaxilc.Status]:
         assert isinstance(status.message, str) and len(status.message) > 10
-    for qp_status in jaxilc.QPStatus:  # a step's codes are its QP's, the loop's added on top
+    for qp_status in jaxilc.qp.QPStatus:  # a step's codes are its QP's, the loop's added on top
         assert jaxilc.Status[qp_status.name] == qp_status
         assert jaxilc.Status[qp_status.name].message.startswith(qp_status.message)
     assert jaxilc.Status.SOLVER_ERROR.message.endswith("step rejected, the input is repeated")
@@ -187,8 +201,8 @@ def test_bands_are_the_difference_rows(linear_system):
     np.testing.assert_allclose(bands.apply(x), qp.C[:k] @ x, rtol=1e-12, atol=1e-12 * float(jnp.abs(qp.C[:k] @ x).max()))
     np.testing.assert_allclose(setup(qp, bands).norms[:k], np.linalg.norm(qp.C[:k], axis=1), rtol=1e-12)
     # with and without the declared structure: the same answer
-    with_bands, _, _ = jaxilc.solve_qp(qp, "active_set", bands=bands)
-    plain, _, _ = jaxilc.solve_qp(qp, "active_set")
+    with_bands, _, _ = jaxilc.qp.solve_qp(qp, "active_set", bands=bands)
+    plain, _, _ = jaxilc.qp.solve_qp(qp, "active_set")
     np.testing.assert_allclose(with_bands.x, plain.x, rtol=1e-10, atol=1e-14)
 
 
@@ -212,7 +226,7 @@ def test_kept_setup_equals_rebuilding_and_the_reference(linear_system, monkeypat
         assert np.all(np.asarray(runs[name].status) == 0), name
     monkeypatch.setattr(_rows, "GRAM_MAX", 0)
     policy = jaxilc.SQPILC(problem, plant, step_size=jaxilc.power_decay(0.8, 0.5), jacobian=F, solver=AS)
-    assert policy.init(u0, plant(u0)).kept.setup.gram is None
+    assert policy.init(u0, plant(u0)).solver.setup.gram is None
     no_gram = jaxilc.run(policy, plant, u0, 6, key=jax.random.key(1), noise_std=1e-6)
     np.testing.assert_allclose(runs["kept"].u, runs["recomputed"].u, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(no_gram.u, runs["recomputed"].u, rtol=1e-9, atol=1e-12)
@@ -260,7 +274,7 @@ def test_rows_as_basis_atoms_and_the_gram_matrix(step_scale):
     M = rng.standard_normal((n, n))
     m = C.shape[0]
     bound = np.where(np.arange(m) < G.shape[0], 0.5, 0.05)  # rows after the banded ones bind too
-    qp = jaxilc.QP(P=jnp.asarray(M @ M.T + np.eye(n)), q=jnp.asarray(10 * rng.standard_normal(n)),
+    qp = jaxilc.qp.QP(P=jnp.asarray(M @ M.T + np.eye(n)), q=jnp.asarray(10 * rng.standard_normal(n)),
                    A=jnp.asarray(A), b=jnp.asarray(A @ (0.01 * rng.standard_normal(n))),  # 0.01 x feasible
                    C=jnp.asarray(C), l=-jnp.asarray(bound), u=jnp.asarray(bound),
                    lb=-jnp.full(n, 0.3), ub=jnp.full(n, 0.3))
@@ -277,15 +291,15 @@ def test_rows_as_basis_atoms_and_the_gram_matrix(step_scale):
     np.testing.assert_allclose(rows.matvec(jnp.asarray(x)), every @ x, rtol=1e-13, atol=1e-13)
     np.testing.assert_allclose(kept.norms, np.linalg.norm(every, axis=1), rtol=1e-14)
     np.testing.assert_allclose(kept.gram, basis @ np.asarray(kept.H) @ basis.T, rtol=1e-12, atol=1e-12)
-    plain, status, _ = jaxilc.solve_qp(qp, "active_set", bands=bands)
-    dense, _, _ = jaxilc.solve_qp(qp, "active_set")
-    reference, _, _ = jaxilc.solve_qp(qp, "proxsuite")
+    plain, status, _ = jaxilc.qp.solve_qp(qp, "active_set", bands=bands)
+    dense, _, _ = jaxilc.qp.solve_qp(qp, "active_set")
+    reference, _, _ = jaxilc.qp.solve_qp(qp, "proxsuite")
     assert int(status) == 0
     np.testing.assert_allclose(plain.x, dense.x, rtol=1e-10, atol=1e-13)
     np.testing.assert_allclose(plain.x, reference.x, rtol=0, atol=1e-8)
     warm = plain._replace(x=jnp.zeros(n))
-    for k in (None, kept):  # hot started, so the kept Gram matrix builds Y and S
-        sol, status, _ = jaxilc.solve_qp(qp, "active_set", warm, kept=k, bands=bands)
+    for state in (None, kept_state(kept)):  # hot started, so the kept Gram matrix builds Y and S
+        sol, status, _ = jaxilc.qp.solve_qp(qp, "active_set", warm, state=state, bands=bands)
         assert int(status) == 0
         np.testing.assert_allclose(sol.x, plain.x, rtol=1e-10, atol=1e-13)
     assert np.sum(np.abs(np.asarray(plain.z)[G.shape[0]:]) > 0) >= 3  # rows after the banded ones active
@@ -351,7 +365,7 @@ def test_a_chain_of_qps_from_the_last_working_set(gram):
     (as the policy does for a linear model): every solution matches Clarabel, the hot starts
     take fewer iterations than cold ones, and the factor carried through 25 QPs still equals
     a fresh factorisation of its S."""
-    from jaxilc._solver import empty_working_set, slots, solve_qp_from
+    from jaxilc._solver import empty_working_set, slots
     from jaxilc._solver._rows import Rows
     from jaxilc._solver._slot_factor import factor
 
@@ -359,18 +373,18 @@ def test_a_chain_of_qps_from_the_last_working_set(gram):
     kept = setup(base, gram=gram)
     rng = np.random.default_rng(1)
     ws = empty_working_set(slots(24, 1 + 40 + 24, None))
-    solve = jax.jit(lambda qp, ws: solve_qp_from(qp, AS, kept=kept, start=ws)[:4])
+    solve = from_working_set(kept)
     hot, cold = [], []
     for i in range(25):
         qp = base._replace(q=base.q + 2.0 * jnp.asarray(rng.standard_normal(24)),
                            u=base.u + 0.1 * i / 25)
         sol, status, iters, ws = solve(qp, ws)
-        _, _, it_cold = jaxilc.solve_qp(qp, AS, kept=kept)
+        _, _, it_cold = jaxilc.qp.solve_qp(qp, AS, state=kept_state(kept))
         assert int(status) == 0
         hot.append(int(iters))
         cold.append(int(it_cold))
         if i % 6 == 0:
-            ref, _, _ = jaxilc.solve_qp(qp, CLARABEL)
+            ref, _, _ = jaxilc.qp.solve_qp(qp, CLARABEL)
             np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
         stat, prim, wrong_sign, comp = kkt_residuals(qp, sol)
         assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-9
@@ -394,13 +408,13 @@ def test_a_hot_start_whose_rows_mostly_leave(gram):
     the KKT conditions, the final factor equals a fresh factorisation of its S, and a
     vmapped batch (one member from the same QP, one from the new one) equals the members
     solved one at a time."""
-    from jaxilc._solver import empty_working_set, slots, solve_qp_from
+    from jaxilc._solver import empty_working_set, slots
     from jaxilc._solver._rows import Rows
     from jaxilc._solver._slot_factor import factor
 
     base = random_qp(7, n=24, m=60, n_eq=0, scale=30.0)
     kept = setup(base, gram=gram)
-    solve = jax.jit(lambda qp, ws: solve_qp_from(qp, AS, kept=kept, start=ws)[:4])
+    solve = from_working_set(kept)
     _, _, _, ws = solve(base, empty_working_set(slots(24, 60 + 24, None)))
     start = {(int(r), int(s)) for r, s in zip(ws.idx, ws.side) if r >= 0}
     flipped = base._replace(q=np.cos(0.8) * base.q + np.sin(0.8) * random_qp(8, n=24, m=60, scale=30.0).q)
@@ -409,7 +423,7 @@ def test_a_hot_start_whose_rows_mostly_leave(gram):
     assert int(status) == 0 and int(iters) < int(cold)  # the survivors were a start
     final = {(int(r), int(s)) for r, s in zip(ws_new.idx, ws_new.side) if r >= 0}
     assert len(start) >= 8 and 0 < len(start & final) <= 0.6 * len(start)  # some stay, many leave
-    ref, _, _ = jaxilc.solve_qp(flipped, CLARABEL)
+    ref, _, _ = jaxilc.qp.solve_qp(flipped, CLARABEL)
     np.testing.assert_allclose(sol.x, ref.x, rtol=1e-7, atol=1e-7 * float(jnp.abs(ref.x).max()))
     stat, prim, wrong_sign, comp = kkt_residuals(flipped, sol)
     assert stat < 1e-10 and prim < 1e-10 and wrong_sign == 0 and comp < 1e-9
@@ -419,7 +433,7 @@ def test_a_hot_start_whose_rows_mostly_leave(gram):
     np.testing.assert_allclose(ws_new.L, factor(S, used), rtol=0, atol=1e-10 * float(jnp.abs(S).max()))
 
     pair = jax.tree.map(lambda a, b: jnp.stack([a, b]), base, flipped)
-    batch = jax.jit(jax.vmap(lambda qp: solve_qp_from(qp, AS, kept=kept, start=ws)))(pair)
+    batch = jax.jit(jax.vmap(lambda qp: solve_qp_from(qp, AS, state=kept_state(kept, ws))))(pair)
     for i, qp in enumerate((base, flipped)):
         one = solve(qp, ws)
         np.testing.assert_allclose(batch[0].x[i], one[0].x, rtol=1e-9, atol=1e-12 * float(jnp.abs(one[0].x).max()))

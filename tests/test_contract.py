@@ -105,10 +105,10 @@ def test_the_state_round_trips_through_a_file_bit_for_bit(policy, tmp_path):
 
 def test_what_an_update_passes_through_comes_back_uncopied():
     """``policy.step`` returns the leaves that the update passed through (SQP-ILC's kept QP
-    set-up) as the very buffers that went in: a step does not copy them."""
+    set-up and the solver's factorisation) as the very buffers that went in: a step does not copy them."""
     policy = POLICIES["sqp_kept"]()
     state = _learned(policy, 1)
     new, _ = policy.step(state, _measure(policy.input(state), 5))
-    kept = jax.tree.leaves(state.kept)
-    assert kept and all(a is b for a, b in zip(jax.tree.leaves(new.kept), kept, strict=True))
+    kept = jax.tree.leaves((state.kept, state.solver.setup))
+    assert kept and all(a is b for a, b in zip(jax.tree.leaves((new.kept, new.solver.setup)), kept, strict=True))
     assert new.u is not state.u

@@ -24,7 +24,7 @@ def banded_qp(seed, bounds=(0.02, 0.015, 0.03)):
     B = rng.standard_normal((n, n)) / np.sqrt(n)
     C = np.concatenate([G, D])
     bound = np.concatenate([np.full((N - k) * M_U, b) for k, b in zip((1, 2, 3), bounds)] + [np.full(4, 0.5)])
-    return jaxilc.QP(P=jnp.asarray(B @ B.T + 0.05 * np.eye(n)), q=jnp.asarray(rng.standard_normal(n)),
+    return jaxilc.qp.QP(P=jnp.asarray(B @ B.T + 0.05 * np.eye(n)), q=jnp.asarray(rng.standard_normal(n)),
                      A=jnp.zeros((0, n)), b=jnp.zeros(0), C=jnp.asarray(C),
                      l=-jnp.asarray(bound), u=jnp.asarray(bound),
                      lb=jnp.full(n, -jnp.inf), ub=jnp.full(n, jnp.inf))
@@ -36,7 +36,7 @@ BANDS = Bands((1, 2, 3), M_U, 1.0)
 @pytest.fixture(scope="module")
 def heavy():
     qp = banded_qp(0)
-    ref, status, _ = jaxilc.solve_qp(qp, CLARABEL)
+    ref, status, _ = jaxilc.qp.solve_qp(qp, CLARABEL)
     assert int(status) == 0
     return qp, ref
 
@@ -54,7 +54,7 @@ def test_every_xla_backend_solves_a_qp_with_more_active_rows_than_slots(heavy):
         np.testing.assert_allclose(sol.x, ref.x, rtol=0, atol=1e-8 * scale)
         stationarity = qp.P @ sol.x + qp.q + qp.C.T @ sol.z + sol.z_box
         assert float(jnp.abs(stationarity).max()) < 1e-10 * float(jnp.abs(qp.q).max())
-    _, status, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("active_set", max_active=64), bands=BANDS)
+    _, status, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("active_set", max_active=64), bands=BANDS)
     assert int(status) == jaxilc.Status.SOLVER_ERROR
 
 
@@ -100,7 +100,7 @@ def test_gradients_through_the_interior_point_path(heavy):
     v = jnp.asarray(np.random.default_rng(5).standard_normal(qp.q.shape[0]))
 
     def f(t):
-        sol, _, _ = jaxilc.solve_qp(qp._replace(q=qp.q + t * v), "interior_point", bands=BANDS)
+        sol, _, _ = jaxilc.qp.solve_qp(qp._replace(q=qp.q + t * v), "interior_point", bands=BANDS)
         return jnp.sum(sol.x)
 
     g = jax.grad(f)(0.0)

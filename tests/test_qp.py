@@ -49,10 +49,10 @@ def test_condensed_and_full_give_the_same_step(linear_system, backend):
     steps = []
     for build in (build_full, build_condensed):
         qp = build(problem, u, p, y, F, R)
-        scaled, s = jaxilc.ruiz_equilibrate(qp)
-        sol, status, _ = jaxilc.solve_qp(scaled, solver)
+        scaled, s = jaxilc.qp.ruiz_equilibrate(qp)
+        sol, status, _ = jaxilc.qp.solve_qp(scaled, solver)
         assert int(status) == jaxilc.Status.SOLVED
-        sol = jaxilc.unscale_solution(sol, s)
+        sol = jaxilc.qp.unscale_solution(sol, s)
         if build is build_full:
             steps.append(step_from_full(problem, sol, u.size))
         else:
@@ -73,7 +73,7 @@ def test_condensed_and_full_give_the_same_step(linear_system, backend):
 def test_scaling_changes_nothing_but_the_path(linear_system):
     problem, u, p, y, F, R = _setting(linear_system, seed=1)
     qp = build_condensed(problem, u, p, y, F, R)
-    scaled, s = jaxilc.ruiz_equilibrate(qp)
+    scaled, s = jaxilc.qp.ruiz_equilibrate(qp)
     # equilibrated: every column of [P; C] (cost factor aside) and every row of C has
     # infinity norm within a factor 2 of one, where the raw problem spans six decades
     kkt = np.vstack([np.asarray(scaled.P) / float(s.c), np.asarray(scaled.C)])
@@ -82,13 +82,13 @@ def test_scaling_changes_nothing_but_the_path(linear_system):
     for norms in (np.abs(kkt).max(0), np.abs(np.asarray(scaled.C)).max(1)):
         assert 0.5 < norms.min() and norms.max() < 2.0
     solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-11, max_iter=100_000, warm_start=False)
-    sol_s, st_s, _it_s = jaxilc.solve_qp(scaled, solver)
+    sol_s, st_s, _it_s = jaxilc.qp.solve_qp(scaled, solver)
     raw_solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-7, max_iter=100_000, warm_start=False, scaling=False)
-    sol_u, st_u, _it_u = jaxilc.solve_qp(qp, raw_solver)
+    sol_u, st_u, _it_u = jaxilc.qp.solve_qp(qp, raw_solver)
     assert int(st_s) == int(st_u) == jaxilc.Status.SOLVED
-    x_s = jaxilc.unscale_solution(sol_s, s).x
+    x_s = jaxilc.qp.unscale_solution(sol_s, s).x
     np.testing.assert_allclose(x_s, sol_u.x, rtol=1e-5, atol=1e-5 * float(jnp.abs(x_s).max()))
-    stat, _, prim = _kkt_residual(qp, jaxilc.unscale_solution(sol_s, s))
+    stat, _, prim = _kkt_residual(qp, jaxilc.qp.unscale_solution(sol_s, s))
     assert stat < 1e-8 and prim < 1e-9
 
 
@@ -103,7 +103,7 @@ def test_solve_qp_hands_the_solver_the_equilibrated_qp_when_scaling(linear_syste
         original = _active_set.solve
 
         def spy(qp, *a, **k):
-            jax.debug.callback(lambda C: seen.append(jaxilc.QP(*[None] * 4, C, *[None] * 4)), qp.C)
+            jax.debug.callback(lambda C: seen.append(jaxilc.qp.QP(*[None] * 4, C, *[None] * 4)), qp.C)
             return original(qp, *a, **k)
 
         monkeypatch.setattr(_active_set, "solve", spy)
@@ -111,39 +111,39 @@ def test_solve_qp_hands_the_solver_the_equilibrated_qp_when_scaling(linear_syste
         module = _proxsuite if backend == "proxsuite" else _qpsolvers
         original = module.solve
         monkeypatch.setattr(module, "solve", lambda problems, *a: seen.extend(problems) or original(problems, *a))
-    ref, st_ref, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("clarabel", eps_abs=1e-12, scaling=False))
+    ref, st_ref, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("clarabel", eps_abs=1e-12, scaling=False))
     seen.clear()
     # an iteration limit no other test uses: a program of its own, traced with the spy
     unique = {"max_iter": 9_973, "eps_abs": 1e-10 if backend != "active_set" else None}
-    got, st, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(backend, scaling=True, **unique))
+    got, st, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver(backend, scaling=True, **unique))
     assert int(st) == int(st_ref) == jaxilc.Status.SOLVED
     row_norms = np.abs(np.asarray(seen[0].C)).max(1)
     assert np.abs(np.asarray(qp.C)).max(1).max() > 1e5 and 0.5 < row_norms.min() and row_norms.max() < 2.0
     np.testing.assert_allclose(got.x, ref.x, rtol=1e-6, atol=1e-6 * float(jnp.abs(ref.x).max()))
     seen.clear()
-    jaxilc.solve_qp(qp, jaxilc.QPSolver(backend, scaling=False, **unique))
+    jaxilc.qp.solve_qp(qp, jaxilc.QPSolver(backend, scaling=False, **unique))
     np.testing.assert_array_equal(np.asarray(seen[0].C), np.asarray(qp.C))
 
 
 def test_a_kept_setup_or_bands_with_scaling_is_refused(linear_system):
     problem, u, p, y, F, R = _setting(linear_system)
     qp = build_condensed(problem, u, p, y, F, R)
-    from jaxilc._solver import Bands, setup
+    from jaxilc._solver import Bands, InsideState, setup
 
     bands = Bands((1, 2, 3), 2, problem.dt)
-    for extra in ({"bands": bands}, {"kept": setup(qp, bands)}):
+    for extra in ({"bands": bands}, {"state": InsideState(setup(qp, bands), None, jnp.zeros((), jnp.int32))}):
         with pytest.raises(ValueError, match="scaling=False"):
-            jaxilc.solve_qp(qp, jaxilc.QPSolver("active_set", scaling=True), **extra)
+            jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("active_set", scaling=True), **extra)
 
 
 def test_proxsuite_matches_clarabel(linear_system):
     problem, u, p, y, F, R = _setting(linear_system, seed=2)
     for build in (build_full, build_condensed):
-        qp, s = jaxilc.ruiz_equilibrate(build(problem, u, p, y, F, R))
-        ref, st_ref, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver(backend="clarabel", eps_abs=1e-10))
-        got, st, _ = jaxilc.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-10))
+        qp, s = jaxilc.qp.ruiz_equilibrate(build(problem, u, p, y, F, R))
+        ref, st_ref, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver(backend="clarabel", eps_abs=1e-10))
+        got, st, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("proxsuite", eps_abs=1e-10))
         assert int(st) == int(st_ref) == jaxilc.Status.SOLVED
-        x_ref, x = jaxilc.unscale_solution(ref, s).x, jaxilc.unscale_solution(got, s).x
+        x_ref, x = jaxilc.qp.unscale_solution(ref, s).x, jaxilc.qp.unscale_solution(got, s).x
         np.testing.assert_allclose(x, x_ref, rtol=1e-6, atol=1e-6 * float(jnp.abs(x_ref).max()))
         # multipliers need not be unique (v, a, j rows can be active together), so check
         # that ProxSuite's satisfy the KKT conditions rather than equal Clarabel's
@@ -153,7 +153,7 @@ def test_proxsuite_matches_clarabel(linear_system):
 
 def test_vmapped_solve_is_one_batched_call_equal_to_single_solves(linear_system, monkeypatch):
     problem, u, p, y, F, R = _setting(linear_system)
-    qps = [jaxilc.ruiz_equilibrate(build_condensed(problem, u, p + d, y, F, R))[0] for d in (0.0, 1e-4, -1e-4)]
+    qps = [jaxilc.qp.ruiz_equilibrate(build_condensed(problem, u, p + d, y, F, R))[0] for d in (0.0, 1e-4, -1e-4)]
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *qps)
     from jaxilc._solver import _host
 
@@ -161,22 +161,22 @@ def test_vmapped_solve_is_one_batched_call_equal_to_single_solves(linear_system,
     original = _host._host_solve
     monkeypatch.setattr(_host, "_host_solve", lambda *a: calls.append(1) or original(*a))
     solver = jaxilc.QPSolver("proxsuite", eps_abs=1e-10)
-    batch, status, _ = jax.vmap(lambda q: jaxilc.solve_qp(q, solver))(stacked)
+    batch, status, _ = jax.vmap(lambda q: jaxilc.qp.solve_qp(q, solver))(stacked)
     assert len(calls) == 1
     for i, qp in enumerate(qps):
-        single, _, _ = jaxilc.solve_qp(qp, solver)
+        single, _, _ = jaxilc.qp.solve_qp(qp, solver)
         np.testing.assert_allclose(batch.x[i], single.x, rtol=1e-7, atol=1e-9)
     assert np.all(np.asarray(status) == 0)
 
 
 def test_infeasible_qp_is_reported():
-    qp = jaxilc.QP(
+    qp = jaxilc.qp.QP(
         P=jnp.eye(2), q=jnp.zeros(2), A=jnp.zeros((0, 2)), b=jnp.zeros(0),
         C=jnp.array([[1.0, 0.0], [1.0, 0.0]]), l=jnp.array([1.0, -jnp.inf]), u=jnp.array([jnp.inf, -1.0]),
         lb=jnp.full(2, -jnp.inf), ub=jnp.full(2, jnp.inf),
     )
     for backend in ("proxsuite", "clarabel", "active_set"):
-        _, status, _ = jaxilc.solve_qp(qp, backend)
+        _, status, _ = jaxilc.qp.solve_qp(qp, backend)
         assert int(status) != jaxilc.Status.SOLVED
 
 
@@ -204,13 +204,13 @@ def test_qp_vjp_matches_finite_differences(backend, equality, definite):
 
     @jax.jit
     def loss(theta):
-        qp = jaxilc.QP(**{**base, "q": base["q"] + theta[:n], "b": base["b"] + theta[n:n + base["b"].size],
+        qp = jaxilc.qp.QP(**{**base, "q": base["q"] + theta[:n], "b": base["b"] + theta[n:n + base["b"].size],
                           "u": base["u"] + theta[n + 1:n + 4], "P": base["P"] * (1 + theta[-1])})
-        sol, _, _ = jaxilc.solve_qp(qp, solver)
+        sol, _, _ = jaxilc.qp.solve_qp(qp, solver)
         return jnp.vdot(weights, sol.x) + 0.1 * jnp.sum(sol.y)
 
     theta = jnp.zeros(n + 5)
-    sol, status, _ = jaxilc.solve_qp(jaxilc.QP(**base), solver)
+    sol, status, _ = jaxilc.qp.solve_qp(jaxilc.qp.QP(**base), solver)
     assert int(status) == jaxilc.Status.SOLVED
     assert np.sum(np.abs(np.asarray(jnp.concatenate([sol.z, sol.z_box]))) > 1e-8) >= 2
     grad = jax.grad(loss)(theta)

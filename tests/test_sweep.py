@@ -109,7 +109,7 @@ def test_a_killed_sweep_resumes_to_the_same_bits_without_redoing_chunks(referenc
         import jaxilc
         ns = runpy.run_path({str(script)!r})
 
-        class DiesAfterTwo(jaxilc.InProcess):
+        class DiesAfterTwo(jaxilc.executors.InProcess):
             def run(self, fn, shared, tasks):
                 for i, result in super().run(fn, shared, tasks):
                     if i == 2:
@@ -139,7 +139,7 @@ def test_a_local_dask_cluster_gives_the_same_bits(reference, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) \
             as cluster, distributed.Client(cluster) as client:
-        res = _sweep(tmp_path / "dask", chunk_size=4, executor=jaxilc.DaskExecutor(client))
+        res = _sweep(tmp_path / "dask", chunk_size=4, executor=jaxilc.executors.DaskExecutor(client))
     assert _bits(res.result, reference.result)
 
 
@@ -202,7 +202,7 @@ def test_bad_input_is_refused_before_any_work(reference, tmp_path):
     with pytest.raises(ValueError, match="not empty and holds no sweep"):
         _sweep(tmp_path / "full")
     with pytest.raises(ValueError, match="cannot reach the Dask scheduler"):
-        _sweep(tmp_path / "d", executor=jaxilc.DaskExecutor("tcp://127.0.0.1:9", timeout=1))
+        _sweep(tmp_path / "d", executor=jaxilc.executors.DaskExecutor("tcp://127.0.0.1:9", timeout=1))
     assert not (tmp_path / "d" / "manifest.json").exists()
     with pytest.raises(ValueError, match="holds no sweep"):
         jaxilc.load_sweep(tmp_path / "full")

@@ -2,7 +2,7 @@ r"""A dual active-set QP solver (Goldfarb–Idnani) that runs inside XLA.
 
 For :math:`\min \tfrac12 x^\top P x + q^\top x` with :math:`P \succ 0` and rows
 :math:`lo \le c_i^\top x \le hi` (the equalities, the two-sided rows and the box of a
-:class:`~jaxilc.QP`, each row normalised to :math:`\|c_i\| = 1`). With
+:class:`~jaxilc.qp.QP`, each row normalised to :math:`\|c_i\| = 1`). With
 :math:`H = P^{-1}` and an active set :math:`\mathcal A` of signed normals
 :math:`n_j = s_j c_{i_j}` (bounds :math:`\beta_j`), the minimiser over
 :math:`N_\mathcal A^\top x = \beta_\mathcal A` is
@@ -39,7 +39,7 @@ What makes it cheap for ILC:
   afresh), until the start is dual feasible.
 - The active set lives in ``max_active`` slots (default ``max(128, n/4)``, never more
   than ``n``): a QP whose active set outgrows them stops with the code ``SLOTS``, never
-  with a wrong answer; :func:`jaxilc.solve_qp` then solves it again from the
+  with a wrong answer; :func:`jaxilc.qp.solve_qp` then solves it again from the
   interior-point crash start with a slot for every row that can be active.
 
 The final active set is re-solved once and refined with one Newton step on the KKT
@@ -214,43 +214,67 @@ def solve(qp: QP, warm_z: jax.Array, kept: Setup, active: jax.Array, *,
     return x, z, code, iters, ws
 
 
+class _Loop(NamedTuple):
+    """One QP as the loop sees it: its rows normalised, with the set-up ``kept`` for
+    :math:`P + \rho I` and the unconstrained minimiser :math:`x_0` of the linear term."""
+
+    qp: QP
+    kept: Setup
+    rows: Rows
+    lo: jax.Array  # (m_total,) normalised lower bounds of [A; C; I]
+    hi: jax.Array
+    x0: jax.Array
+    rtol: float
+
+    @property
+    def m_total(self) -> int:
+        return self.lo.shape[0]
+
+    def bound_of(self, i, s):
+        return jnp.where(s > 0, self.hi[i], -self.lo[i])
+
+    # products with the slots' normals go through the rows (banded, shared by a batch):
+    # the loop's state holds no (k, n) array, which vmap would copy at every iteration
+    def normals_times(self, v, idx, side):  # N_A v
+        g = self.rows.matvec(v) / self.kept.norms
+        return jnp.where(idx >= 0, side * g[jnp.maximum(idx, 0)], 0.0)
+
+    def normals_t_times(self, w, idx, side):  # N_A^T w
+        z = jnp.zeros(self.m_total, self.x0.dtype).at[jnp.where(idx >= 0, idx, self.m_total)].add(
+            side * w / self.kept.norms[jnp.maximum(idx, 0)], mode="drop")
+        return self.rows.rmatvec(z)
+
+    def h_normals_t(self, w, idx, side, Y):  # H N_A^T w
+        return w @ Y if Y is not None else self.kept.solve_P(self.normals_t_times(w, idx, side))
+
+
 def _solve_definite(qp: QP, kept: Setup, rows: Rows, q: jax.Array, start: WorkingSet,
                     active: jax.Array, max_iter, *, rtol: float):
     """The dual active-set method for ``P + rho I`` (``kept``) and linear term ``q``, from
     the working set ``start``."""
-    n_eq, m, n = qp.A.shape[0], qp.C.shape[0], qp.q.shape[0]
-    m_total = n_eq + m + n
-    dtype = qp.q.dtype
     norms = kept.norms
     lo = jnp.concatenate([qp.b, qp.l, qp.lb]) / norms
     hi = jnp.concatenate([qp.b, qp.u, qp.ub]) / norms
-    x0 = -kept.solve_P(q)
-    inverted = jnp.any(lo > hi)  # a row with l > u: no point satisfies it
+    loop = _Loop(qp, kept, rows, lo, hi, -kept.solve_P(q), rtol)
+    state = _first_state(loop, start, active)
+    state = jax.lax.while_loop(lambda st: ~st.done & ~st.full, lambda st: _iteration(loop, st, max_iter), state)
+    x, z, code, iters, ws = _finish(loop, state, q)
+    x = jnp.where(active, x, 0.0)
+    z = jnp.where(active, z, 0.0)
+    code = jnp.where(active, code, SOLVED)
+    return x, z, code, iters, ws
 
-    def bound_of(i, s):
-        return jnp.where(s > 0, hi[i], -lo[i])
 
-    # products with the slots' normals go through the rows (banded, shared by a batch):
-    # the state holds no (k, n) array, which vmap would copy at every iteration
-    def at_slots(g, idx, side):  # N_A v from the normalised row products g = C v / norms
-        return jnp.where(idx >= 0, side * g[jnp.maximum(idx, 0)], 0.0)
-
-    def normals_times(v, idx, side):  # N_A v
-        return at_slots(rows.matvec(v) / norms, idx, side)
-
-    def normals_t_times(w, idx, side):  # N_A^T w
-        z = jnp.zeros(m_total, dtype).at[jnp.where(idx >= 0, idx, m_total)].add(
-            side * w / norms[jnp.maximum(idx, 0)], mode="drop")
-        return rows.rmatvec(z)
-
-    # -- hot start: the working set, pruned until its multipliers are >= 0 ---------------
+def _first_state(loop: _Loop, start: WorkingSet, active) -> _State:
+    """The hot start: the working set ``start``, pruned until its multipliers are >= 0."""
+    kept, dtype, m_total = loop.kept, loop.x0.dtype, loop.m_total
     idx, side, s_diag, L, Y = start
     k0 = idx.shape[0]
     idx = jnp.where(active, idx, -1)
     used = idx >= 0
-    bound = bound_of(jnp.maximum(idx, 0), side)
+    bound = loop.bound_of(jnp.maximum(idx, 0), side)
     bad = used & ~jnp.isfinite(bound)  # a row whose bound went away leaves first
-    rhs = normals_times(x0, idx, side) - jnp.where(used & ~bad, bound, 0.0)
+    rhs = loop.normals_times(loop.x0, idx, side) - jnp.where(used & ~bad, bound, 0.0)
 
     def prune(c):  # every row with a negative multiplier leaves, then the rest are solved again
         idx, side, s_diag, L, rhs, bad, Y, _, _ = c
@@ -269,120 +293,114 @@ def _solve_definite(qp: QP, kept: Setup, rows: Rows, q: jax.Array, start: Workin
     L = jnp.where(well, L, jnp.eye(k0, dtype=dtype))
     mu = jnp.where(used, mu, 0.0)
     idx = jnp.where(used, idx, -1)
-
-    def h_normals_t(w, idx, side, Y):  # H N_A^T w
-        return w @ Y if Y is not None else kept.solve_P(normals_t_times(w, idx, side))
-
-    x = x0 - h_normals_t(mu, idx, side, Y)
+    x = loop.x0 - loop.h_normals_t(mu, idx, side, Y)
     in_set = jnp.zeros(m_total, bool).at[jnp.where(used, idx, m_total)].set(True, mode="drop")
-    zero_n = jnp.zeros(n, dtype)
-    state = _State(
+    inverted = jnp.any(loop.lo > loop.hi)  # a row with l > u: no point satisfies it
+    return _State(
         x=x, idx=idx, side=side, mu=mu, s_diag=s_diag, Y=Y, L=L, in_set=in_set,
         pend=jnp.int32(-1), pend_side=jnp.asarray(1.0, dtype), mu_p=jnp.asarray(0.0, dtype),
-        y_p=zero_n, col_p=jnp.zeros(k0, dtype), d_p=jnp.asarray(1.0, dtype), it=jnp.int32(0),
+        y_p=jnp.zeros_like(loop.x0), col_p=jnp.zeros(k0, dtype), d_p=jnp.asarray(1.0, dtype), it=jnp.int32(0),
         code=jnp.int32(jnp.where(kept.ok, jnp.where(inverted, INFEASIBLE, SOLVED), ERROR)),
         done=~active | ~kept.ok | inverted, full=jnp.asarray(False),
     )
 
-    def body(st: _State) -> _State:
-        used = st.idx >= 0
-        # 1. a new violated row, if none is pending
-        g = rows.matvec(st.x) / norms
-        v_hi, v_lo = g - hi, lo - g
-        scale = jnp.linalg.norm(st.x)
-        tol = rtol * (scale + jnp.where(v_hi >= v_lo, jnp.abs(jnp.where(jnp.isfinite(hi), hi, 0.0)),
-                                        jnp.abs(jnp.where(jnp.isfinite(lo), lo, 0.0))))
-        viol = jnp.where(st.in_set, -jnp.inf, jnp.maximum(v_hi, v_lo) - tol)
-        p = jnp.argmax(viol).astype(jnp.int32)
-        new = st.pend < 0
-        optimal = new & ~(viol[p] > 0)
-        s_new = jnp.where(v_hi[p] >= v_lo[p], 1.0, -1.0)
-        pend = jnp.where(new, p, st.pend)
-        pend_side = jnp.where(new, s_new, st.pend_side)
-        mu_p = jnp.where(new, 0.0, st.mu_p)
-        n_new = rows.normals(p[None], s_new[None], norms)
-        y_new = solve_rows(kept, rows, p[None], (s_new / norms[p])[None], n_new)[:, 0]
-        y_p = jnp.where(new, y_new, st.y_p)
-        if st.Y is not None:  # N_A H n_new and n_new^T H n_new
-            col_new, d_new = jnp.where(used, st.Y @ n_new[0], 0.0), jnp.dot(n_new[0], y_new)
-        else:
-            col_new, d_new = gram_column(kept, rows, st.idx, jnp.where(used, st.side / norms[jnp.maximum(st.idx, 0)], 0.0),
-                                          p, s_new / norms[p])
-        col_p = jnp.where(new, col_new, st.col_p)
-        d_p = jnp.where(new, d_new, st.d_p)
-        # 2. one step towards it: dx = H (n_p - N_A^T r), n_p^T dx = d_p - col_p^T r
-        w, r = forward_back(st.L, used, col_p)
-        dx = y_p - h_normals_t(r, st.idx, st.side, st.Y)
-        theta = d_p - jnp.dot(w, w)  # = d_p - col_p^T r
-        reach = theta > 1e-14 * jnp.maximum(d_p, 1e-300)
-        v = pend_side * g[pend] - bound_of(pend, pend_side)
-        t_full = jnp.where(reach, jnp.maximum(v, 0.0) / jnp.where(reach, theta, 1.0), jnp.inf)
-        blocking = used & (r > 1e-12 * jnp.max(jnp.abs(r), initial=0.0))
-        ratios = jnp.where(blocking, st.mu / jnp.where(blocking, r, 1.0), jnp.inf)
-        j = jnp.argmin(ratios)
-        t_drop = ratios[j]
-        add = t_full <= t_drop
-        infeasible = ~jnp.isfinite(jnp.minimum(t_full, t_drop))
-        free = jnp.argmin(used)  # first free slot
-        overflow = add & used[free] & ~optimal
-        stop = optimal | infeasible | overflow
-        t = jnp.where(stop, 0.0, jnp.minimum(t_full, t_drop))
-        x = jnp.where(reach, st.x - t * dx, st.x)
-        mu = jnp.maximum(st.mu - t * r, 0.0)
-        mu_p = mu_p + t
-        # add p into the first free slot (one row of the factor: bordering),
-        # or drop the blocking row (the slots after it move down one)
-        do_add = add & ~stop
-        do_drop = ~add & ~stop
-        def into_free(a, value):  # the free slot's entry (a row of L or Y) only: no copy of a
-            return a.at[free].set(jnp.where(do_add, value, a[free]))
 
-        L = into_free(st.L, w.at[free].set(jnp.sqrt(jnp.maximum(theta, 0.0))))  # bordering
-        s_diag, idx, side = into_free(st.s_diag, d_p), into_free(st.idx, pend), into_free(st.side, pend_side)
-        mu = into_free(mu, mu_p)
-        Y = None if st.Y is None else into_free(st.Y, y_p)
-        rest = [(idx, -1), (side, 1.0), (mu, 0.0), (col_p, 0.0), (s_diag, 0.0)] + ([] if Y is None else [(Y, 0.0)])
-        L, moved = moved_where(drop_slot, do_drop, L, j, rest)
-        idx, side, mu, col_p, s_diag = moved[:5]
-        Y = None if Y is None else moved[5]
-        gone = jnp.where(do_drop, st.idx[j], m_total)
-        in_set = st.in_set.at[jnp.where(do_add, pend, m_total)].set(True, mode="drop")
-        in_set = in_set.at[gone].set(False, mode="drop")
-        it = st.it + jnp.where(stop, 0, 1).astype(jnp.int32)
-        code = jnp.where(infeasible & ~optimal, INFEASIBLE, SOLVED)
-        code = jnp.where(it >= max_iter, MAX_ITER, code)
-        done = (optimal | infeasible | (it >= max_iter)) & ~overflow
-        done |= ~jnp.all(jnp.isfinite(x))
-        code = jnp.where(jnp.all(jnp.isfinite(x)), code, ERROR)
-        return _State(x, idx, side, mu, s_diag, Y, L, in_set,
-                      jnp.where(do_add | optimal, -1, pend).astype(jnp.int32), pend_side, mu_p,
-                      y_p, col_p, d_p, it, code.astype(jnp.int32), done, overflow)
+def _iteration(loop: _Loop, st: _State, max_iter) -> _State:
+    """One iteration: the most violated row (unless one is pending), then one step towards
+    it, which adds it (full step) or drops the blocking row (partial step)."""
+    kept, rows, norms, m_total, lo, hi = loop.kept, loop.rows, loop.kept.norms, loop.m_total, loop.lo, loop.hi
+    used = st.idx >= 0
+    # 1. a new violated row, if none is pending
+    g = rows.matvec(st.x) / norms
+    v_hi, v_lo = g - hi, lo - g
+    scale = jnp.linalg.norm(st.x)
+    tol = loop.rtol * (scale + jnp.where(v_hi >= v_lo, jnp.abs(jnp.where(jnp.isfinite(hi), hi, 0.0)),
+                                         jnp.abs(jnp.where(jnp.isfinite(lo), lo, 0.0))))
+    viol = jnp.where(st.in_set, -jnp.inf, jnp.maximum(v_hi, v_lo) - tol)
+    p = jnp.argmax(viol).astype(jnp.int32)
+    new = st.pend < 0
+    optimal = new & ~(viol[p] > 0)
+    s_new = jnp.where(v_hi[p] >= v_lo[p], 1.0, -1.0)
+    pend = jnp.where(new, p, st.pend)
+    pend_side = jnp.where(new, s_new, st.pend_side)
+    mu_p = jnp.where(new, 0.0, st.mu_p)
+    n_new = rows.normals(p[None], s_new[None], norms)
+    y_new = solve_rows(kept, rows, p[None], (s_new / norms[p])[None], n_new)[:, 0]
+    y_p = jnp.where(new, y_new, st.y_p)
+    if st.Y is not None:  # N_A H n_new and n_new^T H n_new
+        col_new, d_new = jnp.where(used, st.Y @ n_new[0], 0.0), jnp.dot(n_new[0], y_new)
+    else:
+        col_new, d_new = gram_column(kept, rows, st.idx, jnp.where(used, st.side / norms[jnp.maximum(st.idx, 0)], 0.0),
+                                     p, s_new / norms[p])
+    col_p = jnp.where(new, col_new, st.col_p)
+    d_p = jnp.where(new, d_new, st.d_p)
+    # 2. one step towards it: dx = H (n_p - N_A^T r), n_p^T dx = d_p - col_p^T r
+    w, r = forward_back(st.L, used, col_p)
+    dx = y_p - loop.h_normals_t(r, st.idx, st.side, st.Y)
+    theta = d_p - jnp.dot(w, w)  # = d_p - col_p^T r
+    reach = theta > 1e-14 * jnp.maximum(d_p, 1e-300)
+    v = pend_side * g[pend] - loop.bound_of(pend, pend_side)
+    t_full = jnp.where(reach, jnp.maximum(v, 0.0) / jnp.where(reach, theta, 1.0), jnp.inf)
+    blocking = used & (r > 1e-12 * jnp.max(jnp.abs(r), initial=0.0))
+    ratios = jnp.where(blocking, st.mu / jnp.where(blocking, r, 1.0), jnp.inf)
+    j = jnp.argmin(ratios)
+    t_drop = ratios[j]
+    add = t_full <= t_drop
+    infeasible = ~jnp.isfinite(jnp.minimum(t_full, t_drop))
+    free = jnp.argmin(used)  # first free slot
+    overflow = add & used[free] & ~optimal
+    stop = optimal | infeasible | overflow
+    t = jnp.where(stop, 0.0, jnp.minimum(t_full, t_drop))
+    x = jnp.where(reach, st.x - t * dx, st.x)
+    mu = jnp.maximum(st.mu - t * r, 0.0)
+    mu_p = mu_p + t
+    # 3. add p into the first free slot (one row of the factor: bordering),
+    # or drop the blocking row (the slots after it move down one)
+    do_add = add & ~stop
+    do_drop = ~add & ~stop
 
-    def running(st):
-        return ~st.done & ~st.full
+    def into_free(a, value):  # the free slot's entry (a row of L or Y) only: no copy of a
+        return a.at[free].set(jnp.where(do_add, value, a[free]))
 
-    def finish(st):
-        """Re-solve the final active set and refine once with P itself."""
-        used = st.idx >= 0
-        L = st.L
-        beta = jnp.where(used, bound_of(jnp.maximum(st.idx, 0), st.side), 0.0)
-        mu = schur_solve(L, used, normals_times(x0, st.idx, st.side) - beta)
-        x = x0 - h_normals_t(mu, st.idx, st.side, st.Y)
-        r1 = qp.P @ x + kept.rho * x + q + normals_t_times(mu, st.idx, st.side)
-        r2 = jnp.where(used, normals_times(x, st.idx, st.side) - beta, 0.0)
-        h_r1 = st.Y @ r1 if st.Y is not None else normals_times(kept.solve_P(r1), st.idx, st.side)
-        dmu = schur_solve(L, used, r2 - h_r1)
-        x = x - kept.solve_P(r1 + normals_t_times(dmu, st.idx, st.side))
-        mu = mu + dmu
-        z = jnp.zeros(m_total, dtype).at[jnp.where(used, st.idx, m_total)].add(
-            jnp.where(used, st.side * mu / norms[jnp.maximum(st.idx, 0)], 0.0), mode="drop")
-        finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(z))
-        code = jnp.where(st.full, SLOTS, jnp.where(finite & st.done, st.code, ERROR))
-        return x, z, code, st.it, WorkingSet(st.idx, st.side, st.s_diag, L, st.Y)
+    L = into_free(st.L, w.at[free].set(jnp.sqrt(jnp.maximum(theta, 0.0))))  # bordering
+    s_diag, idx, side = into_free(st.s_diag, d_p), into_free(st.idx, pend), into_free(st.side, pend_side)
+    mu = into_free(mu, mu_p)
+    Y = None if st.Y is None else into_free(st.Y, y_p)
+    rest = [(idx, -1), (side, 1.0), (mu, 0.0), (col_p, 0.0), (s_diag, 0.0)] + ([] if Y is None else [(Y, 0.0)])
+    L, moved = moved_where(drop_slot, do_drop, L, j, rest)
+    idx, side, mu, col_p, s_diag = moved[:5]
+    Y = None if Y is None else moved[5]
+    gone = jnp.where(do_drop, st.idx[j], m_total)
+    in_set = st.in_set.at[jnp.where(do_add, pend, m_total)].set(True, mode="drop")
+    in_set = in_set.at[gone].set(False, mode="drop")
+    it = st.it + jnp.where(stop, 0, 1).astype(jnp.int32)
+    code = jnp.where(infeasible & ~optimal, INFEASIBLE, SOLVED)
+    code = jnp.where(it >= max_iter, MAX_ITER, code)
+    done = (optimal | infeasible | (it >= max_iter)) & ~overflow
+    done |= ~jnp.all(jnp.isfinite(x))
+    code = jnp.where(jnp.all(jnp.isfinite(x)), code, ERROR)
+    return _State(x, idx, side, mu, s_diag, Y, L, in_set,
+                  jnp.where(do_add | optimal, -1, pend).astype(jnp.int32), pend_side, mu_p,
+                  y_p, col_p, d_p, it, code.astype(jnp.int32), done, overflow)
 
-    state = jax.lax.while_loop(running, body, state)
-    x, z, code, iters, ws = finish(state)
-    x = jnp.where(active, x, 0.0)
-    z = jnp.where(active, z, 0.0)
-    code = jnp.where(active, code, SOLVED)
-    return x, z, code, iters, ws
+
+def _finish(loop: _Loop, st: _State, q):
+    """Re-solve the final active set and refine once with P itself:
+    ``(x, z, code, iterations, working set)``."""
+    kept, qp, x0 = loop.kept, loop.qp, loop.x0
+    used = st.idx >= 0
+    L = st.L
+    beta = jnp.where(used, loop.bound_of(jnp.maximum(st.idx, 0), st.side), 0.0)
+    mu = schur_solve(L, used, loop.normals_times(x0, st.idx, st.side) - beta)
+    x = x0 - loop.h_normals_t(mu, st.idx, st.side, st.Y)
+    r1 = qp.P @ x + kept.rho * x + q + loop.normals_t_times(mu, st.idx, st.side)
+    r2 = jnp.where(used, loop.normals_times(x, st.idx, st.side) - beta, 0.0)
+    h_r1 = st.Y @ r1 if st.Y is not None else loop.normals_times(kept.solve_P(r1), st.idx, st.side)
+    dmu = schur_solve(L, used, r2 - h_r1)
+    x = x - kept.solve_P(r1 + loop.normals_t_times(dmu, st.idx, st.side))
+    mu = mu + dmu
+    z = jnp.zeros(loop.m_total, x0.dtype).at[jnp.where(used, st.idx, loop.m_total)].add(
+        jnp.where(used, st.side * mu / kept.norms[jnp.maximum(st.idx, 0)], 0.0), mode="drop")
+    finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(z))
+    code = jnp.where(st.full, SLOTS, jnp.where(finite & st.done, st.code, ERROR))
+    return x, z, code, st.it, WorkingSet(st.idx, st.side, st.s_diag, L, st.Y)

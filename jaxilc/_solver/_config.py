@@ -1,4 +1,4 @@
-"""The QP solve's settings, :class:`QPSolver`, and the names of the backends."""
+"""The QP solve's settings, :class:`QPSolver`, and the one registry of backends."""
 
 from __future__ import annotations
 
@@ -6,9 +6,30 @@ import dataclasses
 from typing import Any
 
 from jaxilc._checks import check_int
+from jaxilc._solver import _proxsuite, _qpsolvers
+from jaxilc._solver._backend import Backend
+from jaxilc._solver._host import HostBackend
+from jaxilc._solver._inside import InsideXLA
 
-XLA_BACKENDS = ("auto", "active_set", "interior_point")
-_DEFAULT_TOL = dict.fromkeys(XLA_BACKENDS, 1e-11)
+_INSIDE = InsideXLA()
+BACKENDS: dict[str, Backend] = {"auto": _INSIDE, "active_set": _INSIDE, "interior_point": _INSIDE,
+                                "proxsuite": HostBackend(_proxsuite)}
+_QPSOLVERS = HostBackend(_qpsolvers)
+
+
+def backend_named(name: str) -> Backend:
+    """The :class:`Backend` called ``name``: one of :data:`BACKENDS`, or any solver that
+    qpsolvers finds installed."""
+    if name in BACKENDS:
+        return BACKENDS[name]
+    import qpsolvers
+
+    if name not in qpsolvers.available_solvers:
+        raise ValueError(
+            f"solver backend {name!r} is not available; choose one of {list(BACKENDS)} or of qpsolvers' "
+            f"{sorted(qpsolvers.available_solvers)}"
+        )
+    return _QPSOLVERS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,8 +59,9 @@ class QPSolver:
             feasible one: the answer does not depend on it. For ProxSuite (default off;
             single box-free QPs only) it saves iterations but costs accuracy.
         scaling: Ruiz-equilibrate the QP in JAX before the solve (:func:`ruiz_equilibrate`,
-            in :func:`solve_qp` itself; the solution is mapped back exactly). A kept set-up,
-            bands or a working set need it off: they describe the QP as given.
+            in :func:`solve_qp` itself; the solution is mapped back exactly). Bands and a
+            kept set-up describe the QP as given, so they need it off (with it on,
+            :meth:`init` keeps none).
             Default: on for the host backends (first-order and interior methods need it),
             off for ``"active_set"``, which normalises its rows itself and whose linear
             algebra does not depend on the column scaling.
@@ -72,22 +94,13 @@ class QPSolver:
     options: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self):
-        xla = self.backend in XLA_BACKENDS
+        xla = backend_named(self.backend).in_xla
         if self.scaling is None:
             object.__setattr__(self, "scaling", not xla)
         if self.warm_start is None:
             object.__setattr__(self, "warm_start", xla)
         if self.proxsuite_preconditioner is None:
             object.__setattr__(self, "proxsuite_preconditioner", not self.scaling)
-        if not xla and self.backend != "proxsuite":
-            import qpsolvers
-
-            if self.backend not in qpsolvers.available_solvers:
-                raise ValueError(
-                    f"solver backend {self.backend!r} is not available; choose one of "
-                    f"{[*XLA_BACKENDS, 'proxsuite']} or of qpsolvers' "
-                    f"{sorted(qpsolvers.available_solvers)}"
-                )
         eps = self.tolerance
         if not (eps >= 0 and self.eps_rel >= 0 and eps + self.eps_rel > 0):
             raise ValueError("solver eps_abs/eps_rel must be non-negative and not both zero")
@@ -101,12 +114,27 @@ class QPSolver:
     @property
     def tolerance(self) -> float:
         """``eps_abs``, or the backend's default when it was not given."""
-        return _DEFAULT_TOL.get(self.backend, 1e-12) if self.eps_abs is None else self.eps_abs
+        if self.eps_abs is not None:
+            return self.eps_abs
+        return 1e-11 if self.in_xla else 1e-12
 
     @property
     def in_xla(self) -> bool:
         """Whether the backend runs inside XLA (no host callback)."""
-        return self.backend in XLA_BACKENDS
+        return self.method.in_xla
+
+    @property
+    def method(self) -> Backend:
+        """The backend's :class:`Backend` (its ``init`` and ``solve``)."""
+        return backend_named(self.backend)
+
+    def init(self, qp=None, bands=None):
+        """The backend's state before a run of QPs (opaque: pass it to :func:`solve_qp`'s
+        ``state``). ``qp``: a QP whose ``P`` and rows every QP of the run shares, so that
+        the solvers inside XLA factor them once and hot-start each QP from the last one's
+        active set; ``None`` (default) when they change. ``bands``: the banded leading rows
+        of ``C`` (:class:`Bands`)."""
+        return self.method.init(self, qp, bands)
 
 
 def as_solver(solver) -> QPSolver:

@@ -4,18 +4,69 @@ start it hands a QP to where the active set moves too much or overflows its slot
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from jaxilc import _linalg
 from jaxilc._qp import QP, QPSolution
 from jaxilc._solver import _active_set, _interior_point
-from jaxilc._solver._active_set import WorkingSet, empty_working_set, setup, slots
-from jaxilc._solver._config import QPSolver
+from jaxilc._solver._active_set import WorkingSet, empty_working_set, slots
+from jaxilc._solver._backend import Backend
+from jaxilc._solver._rows import Setup, setup
 from jaxilc._solver._status import Path
 
 
-def xla_solve(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, start, moved):
+class InsideState(NamedTuple):
+    """What the solvers inside XLA keep between the QPs of a run: the set-up of the QPs'
+    shared ``P`` and rows (``None`` when they change, or with ``scaling``), the last QP's
+    final active set and its factor (the next QP's hot start; ``None`` without a kept
+    set-up or ``warm_start``), and how many rows entered or left the active set at the
+    last solve (``"auto"``'s choice of path)."""
+
+    setup: Setup | None
+    working_set: WorkingSet | None
+    moved: jax.Array
+
+
+class InsideXLA(Backend):
+    """``"auto"``, ``"active_set"`` and ``"interior_point"``: exact to round-off, for a
+    positive definite ``P`` (see :class:`~jaxilc.QPSolver`)."""
+
+    in_xla = True
+
+    def init(self, cfg, qp, bands):
+        moved = jnp.zeros((), jnp.int32)
+        if qp is None or cfg.scaling:
+            return InsideState(None, None, moved)
+        kept = setup(qp, bands, gram=True)
+        if not cfg.warm_start:
+            return InsideState(kept, None, moved)
+        n, m_total = qp.q.shape[0], qp.b.shape[0] + qp.l.shape[0] + qp.q.shape[0]
+        k = slots(n, m_total, cfg.max_active)
+        return InsideState(kept, empty_working_set(k, None if kept.gram is not None else n, qp.q.dtype), moved)
+
+    def solve(self, cfg, bands, qp, warm, state, active):
+        if cfg.scaling and state.setup is not None:
+            raise ValueError("a kept set-up describes the QP as given, not its Ruiz-scaled copy: make the state "
+                             "and solve with QPSolver(..., scaling=False)")
+        sol, code, iters, working_set, path = xla_solve(cfg, bands, qp, warm, state.setup, active,
+                                                        state.working_set, state.moved)
+        new = InsideState(state.setup, None if state.working_set is None else working_set,
+                          moved_rows(warm.z, sol.z))
+        return sol, code, iters, new, path
+
+
+def moved_rows(before: jax.Array, after: jax.Array) -> jax.Array:
+    """How many rows are active (nonzero multiplier) in one of ``before``, ``after`` only."""
+    def active(z):
+        return jnp.abs(z) > 1e-9 * jnp.max(jnp.abs(z), initial=0.0)
+
+    return jnp.sum(active(before) != active(after)).astype(jnp.int32)
+
+
+def xla_solve(cfg, bands, qp: QP, warm: QPSolution, kept, active, start, moved):
     """A solver inside XLA: ``(solution, code, iterations, working set, path)``."""
     n, n_eq, m = qp.q.shape[0], qp.b.shape[0], qp.l.shape[0]
     kept = setup(qp, bands) if kept is None else kept

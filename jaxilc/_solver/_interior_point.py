@@ -2,7 +2,7 @@ r"""A primal-dual interior-point method inside XLA that finds a QP's active set 
 active-set method to finish (a crash start).
 
 It solves :math:`\min \tfrac12 x^\top P x + q^\top x` over the banded difference rows and
-the box of a :class:`~jaxilc.QP` (rows normalised to :math:`\|c_i\| = 1`,
+the box of a :class:`~jaxilc.qp.QP` (rows normalised to :math:`\|c_i\| = 1`,
 :math:`lo \le c_i^\top x \le hi`) by Mehrotra's predictor-corrector method. With slacks
 :math:`s^\pm \ge 0` and multipliers :math:`z^\pm \ge 0` of the upper and lower bounds, each
 iteration solves the Newton system
@@ -14,7 +14,7 @@ iteration solves the Newton system
 
 whose matrix is :math:`P` plus a banded matrix (the rows are differences), factored once
 by Cholesky and used for both the predictor and the corrector, for a fixed number of
-iterations (fewer once the gap is closed). :func:`jaxilc.solve_qp` runs it, under
+iterations (fewer once the gap is closed). :func:`jaxilc.qp.solve_qp` runs it, under
 ``vmap``, member by member for the members that need it.
 
 It does not return a solution: it returns the rows it found active (:math:`z_i > s_i`) with

@@ -16,7 +16,7 @@ class Path(enum.IntEnum):
 
 
 class QPStatus(enum.IntEnum):
-    """The outcome of one QP solve (:func:`jaxilc.solve_qp`); ``QPStatus(code).message``
+    """The outcome of one QP solve (:func:`jaxilc.qp.solve_qp`); ``QPStatus(code).message``
     says what it means. Every code but ``SOLVED`` means the solution must not be used."""
 
     SOLVED = 0  #: solved to the solver's tolerance

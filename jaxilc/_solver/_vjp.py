@@ -8,27 +8,21 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from jaxilc import _linalg
+from jaxilc import _linalg, _trees
 from jaxilc._qp import QP, QPSolution
 from jaxilc._solver._active_set import slots
 from jaxilc._solver._config import QPSolver
-from jaxilc._solver._host import host_solve
-from jaxilc._solver._inside import xla_solve
-from jaxilc._solver._status import Path
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def solve_diff(cfg: QPSolver, bands, qp: QP, warm: QPSolution, kept, active, start, moved):
-    if cfg.in_xla:
-        sol, status, iters, working_set, path = xla_solve(cfg, bands, qp, warm, kept, active, start, moved)
-    else:
-        (sol, status, iters), working_set = host_solve(cfg, qp, warm, active), start
-        path = jnp.int32(Path.HOST)
-    return sol, status.astype(jnp.float64), iters.astype(jnp.float64), working_set, path.astype(jnp.float64)
+def solve_diff(cfg: QPSolver, bands, qp: QP, warm: QPSolution, state, active):
+    sol, status, iters, new, path = cfg.method.solve(cfg, bands, qp, warm, state, active)
+    new = _trees.changed(new, state)  # what the state kept for the run is not copied out
+    return sol, status.astype(jnp.float64), iters.astype(jnp.float64), new, path.astype(jnp.float64)
 
 
-def _solve_fwd(cfg, bands, qp, warm, kept, active, start, moved):
-    out = solve_diff(cfg, bands, qp, warm, kept, active, start, moved)
+def _solve_fwd(cfg, bands, qp, warm, state, active):
+    out = solve_diff(cfg, bands, qp, warm, state, active)
     return out, (qp, out[0])
 
 
@@ -76,9 +70,9 @@ def _solve_bwd(cfg, bands, res, cot):
         lb=g_lo[n_in:],
         ub=g_hi[n_in:],
     )
-    # The kept is P's inverse: its influence is P's, already in grad_qp.P; the working set
-    # only chooses the path to the same solution.
-    return grad_qp, None, None, None, None, None
+    # The backend's state (P's factor, the last working set) only chooses the path to the
+    # same solution: P's influence is in grad_qp.P.
+    return grad_qp, None, None, None
 
 
 def _adjoint_kkt(qp: QP, Ga, used, gx, gy, gza):
