@@ -27,11 +27,13 @@ nav:
       - The policies, and when to use each: how-to/policies.md
   - Constraints that hold on the machine: robust.md
   - The method: engine.md
+  - The QP solvers: solvers.md
   - Benchmarks: benchmarks.md
   - Tuning by gradient: tuning.md
   - The case study: case_study.md
   - The reproduction: reproduction.md
   - API reference: api.md
+  - Developer notes: developer.md
 markdown_extensions:
   - admonition
   - tables

@@ -9,8 +9,6 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from importlib.metadata import version as _version
-
 from jaxilc import executors as executors
 from jaxilc import qp as qp
 from jaxilc._classic import GradientILC as GradientILC
@@ -53,8 +51,7 @@ from jaxilc._tune import Evaluation as Evaluation
 from jaxilc._tune import TuneResult as TuneResult
 from jaxilc._tune import TuningObjective as TuningObjective
 from jaxilc._tune import tune as tune
-
-__version__ = _version("jaxilc")  # the one in pyproject.toml
+from jaxilc._version import __version__ as __version__
 
 # the public names, by what a user does with them
 __all__ = [  # noqa: RUF022 (grouped by use, not sorted)
@@ -76,4 +73,3 @@ __all__ = [  # noqa: RUF022 (grouped by use, not sorted)
     # the QP solver's settings and which path solved a QP; the QP itself in jaxilc.qp
     "QPSolver", "Path", "qp",
 ]
-del _version

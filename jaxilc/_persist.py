@@ -24,6 +24,7 @@ import numpy as np
 
 from jaxilc._files import atomic_savez
 from jaxilc._policy import Policy
+from jaxilc._version import __version__
 
 FORMAT = "jaxilc-state"
 FORMAT_VERSION = 1
@@ -170,9 +171,7 @@ def save_state(path, policy: Policy, state, metadata: dict | None = None) -> Non
         leaves.append({"path": jax.tree_util.keystr(path_), "dtype": a.dtype.str, "shape": list(a.shape),
                        "sha256": hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest(),
                        "key_impl": key_impl})
-    import jaxilc
-
-    meta = {"format": FORMAT, "version": FORMAT_VERSION, "jaxilc": jaxilc.__version__,
+    meta = {"format": FORMAT, "version": FORMAT_VERSION, "jaxilc": __version__,
             "policy": policy_summary(policy), "input_shape": list(np.shape(policy.input(state))),
             "structure": _ADDRESS.sub("", str(treedef)), "leaves": leaves, "metadata": user}
     arrays[_META] = np.frombuffer(json.dumps(meta).encode(), np.uint8)

@@ -531,7 +531,7 @@ class SQPILC(Policy):
             raise ValueError(f"solver {solver.backend!r} cannot solve the full form (singular P)")
         u, p = state.u, state.p
         qp, F = self.build_subproblem(state, y)
-        bands = self._bands(u.shape[1]) if solver.in_xla and not solver.scaling else None
+        bands = None if solver.scaling else self._bands(u.shape[1])  # they describe the unscaled QP
         sol, status, iters, solver_state, path = solve_qp_from(
             qp, solver, self._warm(state, u.size), state=state.solver if own else None, bands=bands, active=active)
         solver_state = solver_state if own else state.solver

@@ -41,7 +41,7 @@ def test_the_api_reference_lists_every_export():
 
     api = (DOCS / "api.md").read_text()
     missing = []
-    for mod in (jaxilc, jaxilc.models, jaxilc.stage):
+    for mod in (jaxilc, jaxilc.qp, jaxilc.executors, jaxilc.models, jaxilc.stage):
         exported = [n for n in vars(mod) if not n.startswith("_") and n != "annotations"
                     and not inspect.ismodule(getattr(mod, n))]
         missing += [f"{mod.__name__}.{n}" for n in exported if f"::: {mod.__name__}.{n}\n" not in api]

@@ -25,7 +25,7 @@ def forward_back(L, used, col):
     leading ones; ``L`` is the identity on the others). One problem: LAPACK's triangular
     solves. A batch: substitution over the rows up to the most used slots of any member,
     every member at once (about as fast, in the case study's batched studies, as one
-    LAPACK call a member: docs/engine.md)."""
+    LAPACK call a member: docs/developer.md)."""
     w = jnp.where(used, _linalg.solve_lower(L, jnp.where(used, col, 0.0)), 0.0)
     r = jnp.where(used, _linalg.solve_lower_t(L, w), 0.0)
     return w, r

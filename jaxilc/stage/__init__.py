@@ -26,6 +26,7 @@ from jaxilc.stage._paper import QUICK as QUICK
 from jaxilc.stage._paper import TRUTHS as TRUTHS
 from jaxilc.stage._paper import Settings as Settings
 from jaxilc.stage._paper import Studies as Studies
+from jaxilc.stage._paper import c_verdict as c_verdict
 from jaxilc.stage._paper import check_settings as check_settings
 from jaxilc.stage._paper import findings as findings
 from jaxilc.stage._paper import machine as machine
@@ -35,24 +36,12 @@ from jaxilc.stage._simulator import StageParams as StageParams
 from jaxilc.stage._simulator import simulator as simulator
 from jaxilc.stage._target import TARGET_ROUNDING as TARGET_ROUNDING
 from jaxilc.stage._target import TARGET_SCALE as TARGET_SCALE
+from jaxilc.stage._target import WORKSPACE as WORKSPACE
 from jaxilc.stage._target import letter_r as letter_r
+from jaxilc.stage._target import problem as problem
 from jaxilc.stage._target import round_corners as round_corners
 from jaxilc.stage._target import target as target
 from jaxilc.stage._tuning import TUNED as TUNED
 from jaxilc.stage._tuning import TuneSettings as TuneSettings
 from jaxilc.stage._tuning import check_tune_settings as check_tune_settings
 from jaxilc.stage._tuning import tune_letter as tune_letter
-
-WORKSPACE = ((-0.01, -0.01), (0.01, 0.01))  #: the stage's usable box for the tool tip, m
-
-
-def problem(n: int = 314, *, scale: float = TARGET_SCALE, rounding: float = TARGET_ROUNDING):
-    """The paper's problem on the letter 'r' (by default the study's :func:`target`; other
-    sizes and corner roundings as in :func:`letter_r`): Qa = 1e6·I, Ra = 1e-2·I, v/a/j
-    limits 2 m/s, 2 m/s², 500 m/s³, the :data:`WORKSPACE` box, dt = 1/400 s."""
-    import jaxilc
-
-    return jaxilc.TrackingProblem(
-        letter_r(n, scale=scale, rounding=rounding), DT, Qa=1e6, Ra=1e-2, v_max=2.0, a_max=2.0, j_max=500.0,
-        workspace=WORKSPACE,
-    )

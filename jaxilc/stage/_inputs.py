@@ -96,8 +96,9 @@ def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_I
 
 @functools.cache
 def _initial_input(kind: str, n: int, scale: float, rounding: float) -> jax.Array:
-    from jaxilc.stage import _models, load_jacobian, load_model, problem
+    from jaxilc.stage import _models
     from jaxilc.stage._planner import time_optimal
+    from jaxilc.stage._target import problem
 
     prob = problem(n, scale=scale, rounding=rounding)
     if kind == "constant_velocity":
@@ -114,6 +115,6 @@ def _initial_input(kind: str, n: int, scale: float, rounding: float) -> jax.Arra
             except ValueError:  # the lap does not fit in n samples yet: round more
                 continue
         raise RuntimeError(f"no rounding in {ROUNDING_WIDTHS} lets a lap fit in n = {n} samples")
-    u, _ = refine(_initial_input("time_optimal", n, scale, rounding), load_model("nl1"), load_jacobian("nl1"), prob.target,
+    u, _ = refine(_initial_input("time_optimal", n, scale, rounding), _models.load_model("nl1"), _models.load_jacobian("nl1"), prob.target,
                   v_max=float(prob.v_max), a_max=float(prob.a_max))
     return u

@@ -15,6 +15,10 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxilc._checks import as_array, check_int, check_nonnegative
+from jaxilc.stage import _target
+from jaxilc.stage._inputs import INITIAL_INPUTS, initial_input
+from jaxilc.stage._models import load_jacobian, load_model
+from jaxilc.stage._simulator import simulator
 from jaxilc.stage._target import TARGET_ROUNDING, TARGET_SCALE
 
 TRUTHS = ("nl2", "stage")
@@ -109,32 +113,36 @@ def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: 
          + ", ".join(f"{k} {v * 1e6:.2f} um" for k, v in finals.items())
          + f"; highest/lowest {finals[hi_name] / finals[lo_name]:.3f} (reproduced above 1.1 with the 5-95 % bands"
          f" apart); the bands of {lo_name} and {hi_name} {'do not overlap' if separated else 'overlap'}"})
-    c = np.asarray(grid["c"])
-    first, last = np.asarray(grid["first"]), np.asarray(grid["last"])
-    mid = (c >= 0.3 - 1e-9) & (c <= 0.6 + 1e-9)
-    table = ", ".join(f"c={ci:.1f}: {a * 1e6:.2f}/{b * 1e6:.2f} um" for ci, a, b in zip(c, first, last))
-    if mid.any() and (c < 0.3 - 1e-9).any() and (c > 0.6 + 1e-9).any():
-        good = (first <= 1.02 * first.min()) & (last <= 1.02 * last.min())  # within 2 % of the best at both
-        low_loses, high_loses = not good[c < 0.3 - 1e-9].all(), not good[c > 0.6 + 1e-9].all()
-        ok = bool(good[mid].any() and low_loses and high_loses)
-        evidence = (f"median rms after {grid['k_first']} / {grid['k_last']} iterations: {table}; reproduced when "
-                    "some c in [0.3, 0.6] is within 2 % of the best c at both while some smaller and some larger "
-                    f"c are not (mid c good: {bool(good[mid].any())}, smaller c worse: {low_loses}, "
-                    f"larger c worse: {high_loses})")
-    else:
-        ok, evidence = False, f"the grid {c.tolist()} needs exponents below 0.3, in [0.3, 0.6] and above 0.6"
+    ok, evidence = c_verdict(grid["c"], grid["first"], grid["last"], grid["k_first"], grid["k_last"])
     findings.append({"finding": "c between about 0.3 and 0.6 decreases fast without hurting the steady state",
                      "reproduced": ok, "evidence": evidence})
     return findings
 
 
+def c_verdict(c, first, last, k_first: int, k_last: int) -> tuple[bool, str]:
+    """The rule for the paper's finding on ``c``: reproduced when some ``c`` in [0.3, 0.6]
+    has a median rms within 2 % of the best ``c``'s both after ``k_first`` iterations
+    (``first``) and after ``k_last`` (``last``), while some smaller and some larger ``c``
+    do not. Returns ``(reproduced, evidence)``."""
+    c, first, last = np.asarray(c), np.asarray(first), np.asarray(last)
+    mid = (c >= 0.3 - 1e-9) & (c <= 0.6 + 1e-9)
+    table = ", ".join(f"c={ci:.1f}: {a * 1e6:.2f}/{b * 1e6:.2f} um" for ci, a, b in zip(c, first, last))
+    if not (mid.any() and (c < 0.3 - 1e-9).any() and (c > 0.6 + 1e-9).any()):
+        return False, f"the grid {c.tolist()} needs exponents below 0.3, in [0.3, 0.6] and above 0.6"
+    good = (first <= 1.02 * first.min()) & (last <= 1.02 * last.min())  # within 2 % of the best at both
+    low_loses, high_loses = not good[c < 0.3 - 1e-9].all(), not good[c > 0.6 + 1e-9].all()
+    ok = bool(good[mid].any() and low_loses and high_loses)
+    return ok, (f"median rms after {k_first} / {k_last} iterations: {table}; reproduced when "
+                "some c in [0.3, 0.6] is within 2 % of the best c at both while some smaller and some larger "
+                f"c are not (mid c good: {bool(good[mid].any())}, smaller c worse: {low_loses}, "
+                f"larger c worse: {high_loses})")
+
+
 def machine(truth: str):
     """The plant that plays the machine: ``"nl2"`` (the trained NL2) or ``"stage"`` (the
     physics simulator)."""
-    from jaxilc import stage
-
     _check_truth(truth)
-    return stage.load_model("nl2") if truth == "nl2" else stage.simulator()
+    return load_model("nl2") if truth == "nl2" else simulator()
 
 
 def _row(res, i: int):
@@ -166,17 +174,16 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
     import tqdm
 
     import jaxilc
-    from jaxilc import stage
 
     settings = check_settings(settings)
     say = tqdm.tqdm.write if progress else (lambda *_: None)
     letter = {"scale": settings.scale, "rounding": settings.rounding}
-    problem = stage.problem(**letter)
+    problem = _target.problem(**letter)
     truth = machine(settings.truth)
-    models = {"LM": stage.load_model("lm"), "NL1": stage.load_model("nl1")}
-    jacobians = {"LM": stage.load_jacobian("lm"), "NL1": stage.load_jacobian("nl1")}
+    models = {"LM": load_model("lm"), "NL1": load_model("nl1")}
+    jacobians = {"LM": load_jacobian("lm"), "NL1": load_jacobian("nl1")}
     say("initial inputs: constant velocity, time-optimal (LM), refined (NL1) ...")
-    inits = {kind: stage.initial_input(kind, **letter) for kind in stage.INITIAL_INPUTS}
+    inits = {kind: initial_input(kind, **letter) for kind in INITIAL_INPUTS}
     K, R = settings.iterations, settings.realizations
     solver = jaxilc.QPSolver("auto", max_active=settings.max_active)
 

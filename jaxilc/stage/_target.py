@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxilc._checks import check_int
+from jaxilc.stage._simulator import DT
 
 # Geometry in millimetres before scaling (x to the right, y up): a stem x in [0, 2],
 # y in [0, 10], and a shoulder that is a quarter ring about O with outer radius RO and
@@ -103,3 +104,18 @@ def target(n: int = 314) -> jnp.ndarray:
     rounded by :data:`TARGET_ROUNDING` samples, chosen by the floor ablation so that the
     converged error can fall below the paper's 32.1 µm refined start."""
     return letter_r(n, scale=TARGET_SCALE, rounding=TARGET_ROUNDING)
+
+
+WORKSPACE = ((-0.01, -0.01), (0.01, 0.01))  #: the stage's usable box for the tool tip, m
+
+
+def problem(n: int = 314, *, scale: float = TARGET_SCALE, rounding: float = TARGET_ROUNDING):
+    """The paper's problem on the letter 'r' (by default the study's :func:`target`; other
+    sizes and corner roundings as in :func:`letter_r`): Qa = 1e6·I, Ra = 1e-2·I, v/a/j
+    limits 2 m/s, 2 m/s², 500 m/s³, the :data:`WORKSPACE` box, dt = 1/400 s."""
+    import jaxilc  # the front door (the wing builds on the core)
+
+    return jaxilc.TrackingProblem(
+        letter_r(n, scale=scale, rounding=rounding), DT, Qa=1e6, Ra=1e-2, v_max=2.0, a_max=2.0, j_max=500.0,
+        workspace=WORKSPACE,
+    )

@@ -20,7 +20,10 @@ import numpy as np
 from jaxilc._checks import as_array, check_int, check_nonnegative, check_positive
 from jaxilc._study import NOISE_STD
 from jaxilc._tune import MEASURES
-from jaxilc.stage._paper import FULL
+from jaxilc.stage._inputs import initial_input
+from jaxilc.stage._models import load_jacobian, load_model
+from jaxilc.stage._paper import FULL, machine
+from jaxilc.stage._target import problem as letter_problem
 
 TUNED = ("schedule", "per_iteration", "weights")
 PAPER_C = 0.5
@@ -74,14 +77,13 @@ def tune_letter(settings: TuneSettings = DEFAULT, progress: bool = True) -> dict
     import optax
 
     import jaxilc
-    from jaxilc import stage
 
     settings = check_tune_settings(settings)
     K, R = settings.iterations, settings.realizations
-    problem, truth = stage.problem(), stage.machine("nl2")
-    u0 = stage.initial_input("time_optimal")
-    paper = jaxilc.SQPILC(problem, stage.load_model("lm"), step_size=jaxilc.power_decay(FULL.eta0, PAPER_C),
-                          jacobian=stage.load_jacobian("lm"), constant_jacobian=True)
+    problem, truth = letter_problem(), machine("nl2")
+    u0 = initial_input("time_optimal")
+    paper = jaxilc.SQPILC(problem, load_model("lm"), step_size=jaxilc.power_decay(FULL.eta0, PAPER_C),
+                          jacobian=load_jacobian("lm"), constant_jacobian=True)
     if settings.tuned == "schedule":
         start = paper
         tuned, bounds = (lambda p: (p.step_size.eta0, p.step_size.c)), ("unit", "positive")
