@@ -27,7 +27,7 @@ from jaxilc._policy import Policy
 from jaxilc._version import __version__
 
 FORMAT = "jaxilc-state"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: SQP-ILC's state holds its QP backend's state in ILCState.solver
 _META = "__meta__"
 _PROBLEM_FIELDS = ("target", "dt", "Qa", "Ra", "v_max", "a_max", "j_max", "workspace")
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
