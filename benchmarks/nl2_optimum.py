@@ -1,0 +1,164 @@
+"""The paper's side note, tested: with NL2 as both model and machine, is SQP-ILC's fixed
+point the optimum of the NL2 problem itself?
+
+Run: ``python benchmarks/nl2_optimum.py [--iterations K]`` (needs cyipopt: ``apt-get install
+coinor-libipopt-dev liblapack-dev libblas-dev && pip install cyipopt``).
+
+Two routes to the same problem, both from the time-optimal start (and IPOPT once more from
+SQP-ILC's last input, to see whether it finds a lower cost near it):
+
+- **the NLP**: :math:`\\min_u J(u, \\mathrm{NL2}(u))` under the v/a/j limits (linear rows) and
+  the workspace (:math:`\\mathrm{NL2}(u) \\in \\mathcal W`, nonlinear), solved by IPOPT
+  (cyipopt) with exact first derivatives from JAX and IPOPT's limited-memory quasi-Newton
+  Hessian (``--hessian exact``: the Lagrangian's by ``jax.hessian``, about a minute an
+  evaluation on 2 cores), IPOPT's default tolerance 1e-8;
+- **SQP-ILC**: ``jaxilc.run`` of ``SQPILC(problem, NL2, jacobian=load_jacobian("nl2"))`` on
+  NL2 itself, no noise, full steps (η = 1) and diminishing ones (η0 = 1, c = 0.5), ``K``
+  iterations.
+
+Printed for each: the rms of NL2's output against the target, the cost J, the largest
+limit excess, ``‖u − u*‖∞ / ‖u*‖∞`` against ``u*``, the input of lowest cost that any route
+found, the last step's norm and the
+wall time (compilation included, and the NLP's JAX functions compiled before its clock).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cyipopt
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxilc
+from jaxilc import stage
+from jaxilc._qp import limit_rows
+
+
+def nlp_optimum(problem, model, jacobian, u0, tol, exact_hessian, max_iter):
+    """IPOPT on min J(u, model(u)) s.t. limits and workspace: (u*, seconds, iterations, status, message)."""
+    shape, n = u0.shape, u0.size
+    G, lo, hi = (np.asarray(a) for a in limit_rows(problem, jnp.zeros(shape)))  # lo <= G vec(u) <= hi
+    ws_lo, ws_hi = (np.broadcast_to(np.asarray(b, float), problem.target.shape).ravel() for b in problem.workspace)
+    unflat = lambda x: x.reshape(shape)
+    f = jax.jit(lambda x: problem.cost(unflat(x), model(unflat(x))))
+    grad = jax.jit(jax.grad(lambda x: problem.cost(unflat(x), model(unflat(x)))))
+    out = jax.jit(lambda x: model(unflat(x)).ravel())
+    jac_out = jax.jit(lambda x: jacobian(unflat(x)))
+
+    def lagrangian(x, sigma, lam):
+        return sigma * problem.cost(unflat(x), model(unflat(x))) + jnp.dot(lam, model(unflat(x)).ravel())
+
+    hess = jax.jit(jax.hessian(lagrangian))
+    rows, cols = np.tril_indices(n)
+    m_lin = G.shape[0]
+    # the constraints' sparsity (IPOPT factors its KKT system sparsely): the limit rows' own
+    # nonzeros, and the model's Jacobian within the band its nonzeros span at u0 (a window
+    # model's output depends on a window of inputs only)
+    F0 = np.asarray(jacobian(u0))
+    i_nz, j_nz = np.nonzero(F0)
+    below, above = int(np.max(i_nz - j_nz)), int(np.max(j_nz - i_nz))
+    i_all, j_all = np.indices(F0.shape)
+    in_band = (i_all - j_all <= below + shape[1]) & (j_all - i_all <= above + shape[1])
+    g_rows, g_cols = np.nonzero(G)
+    f_rows, f_cols = np.nonzero(in_band)
+    structure = (np.concatenate([g_rows, m_lin + f_rows]), np.concatenate([g_cols, f_cols]))
+
+    class NLP:
+        def objective(self, x):
+            return float(f(x))
+
+        def gradient(self, x):
+            return np.asarray(grad(x))
+
+        def constraints(self, x):
+            return np.concatenate([G @ x, np.asarray(out(x))])
+
+        def jacobianstructure(self):
+            return structure
+
+        def jacobian(self, x):
+            F = np.asarray(jac_out(x))
+            assert not np.any(F[~in_band]), "the model's Jacobian left its band"
+            return np.concatenate([G[g_rows, g_cols], F[f_rows, f_cols]])
+
+        def hessianstructure(self):
+            return rows, cols
+
+        def hessian(self, x, lagrange, obj_factor):
+            return np.asarray(hess(x, obj_factor, lagrange[m_lin:]))[rows, cols]
+
+        def intermediate(self, alg_mod, it, obj, inf_pr, inf_du, *rest):
+            iterations.append(it)
+            if it % 100 == 0:
+                print(f"  IPOPT iteration {it}: J = {obj:.8g}, primal infeasibility {inf_pr:.1e}, "
+                      f"dual infeasibility {inf_du:.1e} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    x0 = np.asarray(u0).ravel()
+    for fn in (f, grad, out, jac_out):  # compiled before the clock starts
+        jax.block_until_ready(fn(x0))
+    if exact_hessian:
+        jax.block_until_ready(hess(x0, 1.0, np.zeros(ws_lo.size)))
+    else:
+        del NLP.hessianstructure, NLP.hessian
+    iterations = []
+    nlp = cyipopt.Problem(n=n, m=m_lin + ws_lo.size, problem_obj=NLP(), lb=np.full(n, -1e20), ub=np.full(n, 1e20),
+                          cl=np.concatenate([lo, ws_lo]), cu=np.concatenate([hi, ws_hi]))
+    nlp.add_option("tol", tol)
+    nlp.add_option("max_iter", max_iter)
+    nlp.add_option("print_level", 0)
+    if not exact_hessian:
+        nlp.add_option("hessian_approximation", "limited-memory")
+    t0 = time.perf_counter()
+    x, info = nlp.solve(x0)
+    seconds = time.perf_counter() - t0
+    return unflat(jnp.asarray(x)), seconds, iterations[-1], info["status"], info["status_msg"]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--iterations", type=int, default=200)
+    parser.add_argument("--tol", type=float, default=1e-8, help="IPOPT's tol (its default)")
+    parser.add_argument("--max-iter", type=int, default=1000, help="IPOPT's iteration limit")
+    parser.add_argument("--hessian", choices=("lbfgs", "exact"), default="lbfgs")
+    args = parser.parse_args()
+    problem, nl2, jac = stage.problem(), stage.load_model("nl2"), stage.load_jacobian("nl2")
+    u0 = stage.initial_input("time_optimal")
+    rows = []
+    for label, c in (("SQP-ILC, eta = 1", 0.0), ("SQP-ILC, eta0 = 1, c = 0.5", 0.5)):
+        policy = jaxilc.SQPILC(problem, nl2, jacobian=jac, step_size=jaxilc.power_decay(1.0, c))
+        t0 = time.perf_counter()
+        res = jaxilc.run(policy, nl2, u0, args.iterations)
+        jax.block_until_ready(res.u)
+        seconds = time.perf_counter() - t0
+        rejected = int(jaxilc.Status.rejected(res.status).sum())
+        rows.append((label, res.u[-1], res, seconds, f"{rejected} of {args.iterations} steps rejected"))
+    exact = args.hessian == "exact"
+    for label, start in (("time-optimal start", u0), ("SQP-ILC's last input (c = 0.5)", rows[-1][1])):
+        u_nlp, t_nlp, its, status, message = nlp_optimum(problem, nl2, jac, start, args.tol, exact, args.max_iter)
+        rows.insert(len(rows) - 2, (f"NLP (IPOPT, {args.hessian} Hessian) from the {label}", u_nlp, None, t_nlp,
+                                    f"{its} IPOPT iterations, status {status}: {message.decode()}"))
+    u_star = min((r[1] for r in rows), key=lambda u: float(problem.cost(u, nl2(u))))  # the lowest cost found
+    scale = float(jnp.abs(u_star).max())
+    print(f"NL2 as model and machine, time-optimal start, no noise; SQP-ILC {args.iterations} iterations\n")
+    print("u*: the input of lowest cost any route found\n")
+    print("| route | rms (um) | cost J | limit excess | ‖u − u*‖∞/‖u*‖∞ | last step norm | s | note |")
+    print("|---|---:|---:|---:|---:|---:|---:|---|")
+    for label, u, res, seconds, note in rows:
+        y = nl2(u)
+        step = "–" if res is None else f"{float(res.step_norm[-1]):.2e}"
+        print(f"| {label} | {float(problem.rms(y)) * 1e6:.3f} | {float(problem.cost(u, y)):.6g} | "
+              f"{float(problem.limit_excess(u)):.1e} | {float(jnp.abs(u - u_star).max()) / scale:.2e} | {step} | "
+              f"{seconds:.1f} | {note} |")
+    for label, _, res, _, _ in rows:
+        if res is None:
+            continue
+        rms = np.asarray(res.rms) * 1e6
+        marks = [k for k in (1, 5, 10, 20, 50, 100, 200, 400) if k <= args.iterations]
+        print(f"\n{label}: rms (um) after " + ", ".join(f"{k}: {rms[k]:.3f}" for k in marks))
+
+
+if __name__ == "__main__":
+    main()
