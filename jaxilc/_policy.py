@@ -525,8 +525,8 @@ class SQPILC(Policy):
         return step, status, iters
 
     def _solve_subproblem(self, state, y, solver=None, active=None):
-        own = solver is None or as_solver(solver) == self.solver
         solver = self.solver if solver is None else as_solver(solver)
+        own = solver == self.solver  # the state's solver part is the policy's own backend's
         if solver.in_xla and self.formulation == "full":
             raise ValueError(f"solver {solver.backend!r} cannot solve the full form (singular P)")
         u, p = state.u, state.p

@@ -43,9 +43,7 @@ class InsideXLA(Backend):
         kept = setup(qp, bands, gram=True)
         if not cfg.warm_start:
             return InsideState(kept, None, moved)
-        n, m_total = qp.q.shape[0], qp.b.shape[0] + qp.l.shape[0] + qp.q.shape[0]
-        k = slots(n, m_total, cfg.max_active)
-        return InsideState(kept, empty_working_set(k, None if kept.gram is not None else n, qp.q.dtype), moved)
+        return InsideState(kept, _no_rows(cfg, qp, kept), moved)
 
     def solve(self, cfg, bands, qp, warm, state, active):
         if cfg.scaling and state.setup is not None:
@@ -84,9 +82,7 @@ def xla_solve(cfg, bands, qp: QP, warm: QPSolution, kept, active, start, moved):
         sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
         return sol, code, iters, working_set, jnp.zeros((), jnp.int32)
     if cfg.backend == "interior_point":
-        k = slots(n, n_eq + m + n, cfg.max_active)
-        empty = empty_working_set(k, None if kept.gram is not None else n, qp.q.dtype)
-        working_set = empty if start is None else start
+        working_set = _no_rows(cfg, qp, kept) if start is None else start
         x, z, code, iters = jnp.zeros_like(qp.q), jnp.zeros_like(warm_z), jnp.int32(_active_set.SOLVED), jnp.int32(0)
         handed = active
     else:
@@ -108,6 +104,14 @@ def xla_solve(cfg, bands, qp: QP, warm: QPSolution, kept, active, start, moved):
         handed, (x, z, code, iters, working_set), qp, kept)
     sol = QPSolution(x, z[:n_eq], z[n_eq : n_eq + m], z[n_eq + m :])
     return sol, code, iters, working_set, handed.astype(jnp.int32) * Path.INTERIOR_POINT
+
+
+def _no_rows(cfg, qp: QP, kept: Setup) -> WorkingSet:
+    """An empty working set in ``cfg``'s slots for ``qp``, with room for ``Y`` where the
+    set-up ``kept`` has no Gram matrix."""
+    n = qp.q.shape[0]
+    k = slots(n, qp.b.shape[0] + qp.l.shape[0] + n, cfg.max_active)
+    return empty_working_set(k, None if kept.gram is not None else n, qp.q.dtype)
 
 
 def _fit(full: WorkingSet, like: WorkingSet) -> WorkingSet:
