@@ -15,10 +15,11 @@ training loss and best validation rms. ``--memory`` prints, per family, the shar
 simulator's linearised input-output map (``dy/du - I`` along test trajectories) at lags a
 window of 40, 80 or 200 samples cannot see. Also prints the linearised closed loop's slowest
 time constant at rest and in motion (friction off): the memory a window must cover.
-``--hammerstein A`` replaces the simulator by a plant built for the window MLP:
-``y = u + h * (A tanh(u̇ / 5 mm/s))`` per axis, the friction's sign of the *reference's*
-velocity through a fixed linear filter ``h`` (unit DC gain, 8 Hz, ζ 0.7, 80 lags): friction
-that does not act on a velocity the error itself moves. Nothing here changes the shipped
+``--hammerstein A`` replaces the simulator by :func:`jaxilc.stage.hammerstein` of amplitude A
+(the case study's second stage at A = 600e-6): ``y = u + h * (A tanh(u̇ / 5 mm/s))`` per
+axis, the friction's sign of the *reference's* velocity through a fixed linear filter ``h``
+(unit DC gain, 8 Hz, ζ 0.7, 80 lags): friction that does not act on a velocity the error
+itself moves. Nothing here changes the shipped
 models.
 """
 
@@ -38,20 +39,6 @@ from jaxilc.models import WindowedMLP, as_plant, fit, fit_lifted_linear
 from jaxilc.models._windowed import history_windows
 from jaxilc.stage import _data, _models
 from jaxilc.stage._simulator import DT, _checked, _substep
-
-
-def hammerstein(amplitude: float, v_eps: float = 5e-3, hz: float = 8.0, zeta: float = 0.7, lags: int = 80):
-    """``u -> u + h * (amplitude · tanh(u̇ / v_eps))`` per axis (see the module's note)."""
-    t = np.arange(lags) * DT
-    w = 2 * np.pi * hz
-    h = np.exp(-zeta * w * t) * np.sin(w * np.sqrt(1 - zeta**2) * t)
-    h = jnp.asarray(h / h.sum())
-
-    def plant(u):
-        g = amplitude * jnp.tanh(jnp.diff(u, axis=0, prepend=u[:1]) / DT / v_eps)
-        return u + jax.vmap(lambda col: jnp.convolve(col, h)[: u.shape[0]], in_axes=1, out_axes=1)(g)
-
-    return plant
 
 
 def slowest_time_constant(params) -> float:
@@ -151,7 +138,7 @@ def main():
     print(f"changes {changes or 'none'}; slowest time constant at rest {slowest_time_constant(params) * 1e3:.0f} ms, "
           f"in motion (friction off) {slowest_time_constant(moving) * 1e3:.0f} ms")
     t0 = time.perf_counter()
-    source = {"params": params} if args.hammerstein is None else {"plant": hammerstein(args.hammerstein)}
+    source = {"params": params} if args.hammerstein is None else {"plant": stage.hammerstein(args.hammerstein)}
     if args.hammerstein is not None:
         print(f"the plant: u + h * ({args.hammerstein * 1e6:g} um tanh(du/dt / 5 mm/s)), not the simulator")
     train = _data.split("train", 0, args.train_count, **source)

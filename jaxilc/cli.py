@@ -6,7 +6,7 @@ import argparse
 
 
 def _add_reproduce(sub) -> None:
-    from jaxilc.reproduce import FULL, QUICK, TRUTHS
+    from jaxilc.reproduce import FULL, QUICK, STAGES, TRUTHS
 
     p = sub.add_parser(
         "reproduce",
@@ -23,7 +23,11 @@ def _add_reproduce(sub) -> None:
     p.add_argument("--iterations", type=int, default=None,
                    help=f"ILC iterations per run (default {FULL.iterations}, --quick {QUICK.iterations})")
     p.add_argument("--truth", choices=TRUTHS, default="nl2",
-                   help="the machine: the NL2 model as in the paper (default) or the physics simulator 'stage'")
+                   help="the machine: the NL2 model as in the paper (default) or the stage's own machine 'stage' "
+                   "(for the precision stage, the physics simulator)")
+    p.add_argument("--stage", choices=STAGES, default=FULL.stage,
+                   help=f"the stage whose models (and machine) the study uses (default {FULL.stage}; 'hammerstein': "
+                   "the stage on which NL1 is ten times better than LM, for the paper's hypothesis)")
     p.add_argument("--noise-std", type=float, default=FULL.noise_std,
                    help=f"measurement noise std per sample and axis, metres (default {FULL.noise_std:g})")
     p.add_argument("--eta0", type=float, default=FULL.eta0,
@@ -56,7 +60,7 @@ def _reproduce(args, parser) -> None:
     settings = base._replace(
         realizations=base.realizations if args.realizations is None else args.realizations,
         iterations=base.iterations if args.iterations is None else args.iterations,
-        truth=args.truth, noise_std=args.noise_std, eta0=args.eta0, c=args.c, seed=args.seed,
+        truth=args.truth, stage=args.stage, noise_std=args.noise_std, eta0=args.eta0, c=args.c, seed=args.seed,
         scale=args.scale, rounding=args.rounding, max_active=args.max_active,
         width=args.width, c_grid=tuple(args.c_grid) if args.c_grid else base.c_grid)
     try:
@@ -196,7 +200,8 @@ def main(argv: list[str] | None = None) -> None:
 
     train = sub.add_parser("train", help="regenerate the case study's LM/NL1/NL2 weights from scratch (minutes)")
     train_module.add_arguments(train)
-    sub.add_parser("sigma", help="print the prediction-error table of LM, NL1, NL2 against the stage simulator")
+    sigma = sub.add_parser("sigma", help="print the prediction-error table of a stage's LM, NL1, NL2 against its machine")
+    sigma.add_argument("--stage", choices=train_module.STAGES, default="precision", help="the stage (default precision)")
     _add_reproduce(sub)
     _add_tune(sub)
     _add_loop(sub)
@@ -214,7 +219,7 @@ def main(argv: list[str] | None = None) -> None:
     elif args.command == "sigma":
         from jaxilc.stage import sigma_table
 
-        train_module.print_sigma_table(sigma_table())
+        train_module.print_sigma_table(sigma_table(stage=args.stage), args.stage)
     elif args.command == "reproduce":
         _reproduce(args, parser)
     elif args.command == "tune":

@@ -15,10 +15,21 @@ from pathlib import Path
 import numpy as np
 
 from jaxilc._files import atomic_write
-from jaxilc.stage import COMPARE_C, FULL, QUICK, TRUTHS, Settings, check_settings, findings
+from jaxilc.stage import (
+    COMPARE_C,
+    FULL,
+    QUICK,
+    STAGES,
+    TRUTHS,
+    Settings,
+    check_settings,
+    findings,
+    hypothesis,
+)
 from jaxilc.stage._paper import AFTER
 
-__all__ = ["COMPARE_C", "FIGURES", "FULL", "QUICK", "TRUTHS", "Settings", "check_settings", "findings"]
+__all__ = ["COMPARE_C", "FIGURES", "FULL", "QUICK", "STAGES", "TRUTHS", "Settings", "check_settings", "findings",
+           "hypothesis"]
 
 FIGURES = (
     "error_vs_iteration_init_xi.png",
@@ -84,8 +95,8 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     k_first, k_last = min(10, K), K
 
     truth_jit = jax.jit(truth)
-    regime = (f"η0 = {settings.eta0:g}, noise σ = {settings.noise_std * 1e6:g} µm, R = {settings.realizations}, "
-              f"truth {settings.truth.upper()}")
+    regime = (f"{settings.stage} stage, η0 = {settings.eta0:g}, noise σ = {settings.noise_std * 1e6:g} µm, "
+              f"R = {settings.realizations}, truth {settings.truth.upper()}")
     studies = {}
     curves_xi = {name: _band(runs["init_xi", name, "constant_velocity"].summary) for name in models}
     plots.error_vs_iteration(out / FIGURES[0], curves_xi,
@@ -136,7 +147,7 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     along = {}
     for name in models:
         u = runs["init_xi", name, "constant_velocity"].result.u[0]  # (R, K+1, N, 2), c = settings.c
-        sigma = stage.errors_along(u)  # pair -> (R, K+1), µm
+        sigma = stage.errors_along(u, stage=settings.stage)  # pair -> (R, K+1), µm
         along[f"{name} run"] = {pair: {"median": np.median(s, axis=0), "lo": np.quantile(s, 0.05, axis=0),
                                        "hi": np.quantile(s, 0.95, axis=0)} for pair, s in sigma.items()}
     plots.model_errors_along(out / FIGURES[7], {run: {pair: {k: v * 1e-6 for k, v in band.items()}
@@ -155,16 +166,18 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     grid_medians = {"c": c_vals, "first": at[f"after {k_first} iterations"]["median"], "k_first": k_first,
                     "last": at[f"after {k_last} iterations"]["median"], "k_last": k_last}
     judged = findings(curves_xi, finals, spreads, grid_medians)
+    hypothesis_verdict = hypothesis(curves_xi)
 
     say("prediction-error table ...")
     rejected = {"/".join(job): int(jaxilc.Status.rejected(r.result.status).sum()) for job, r in runs.items()}
     results = {
-        "sigma_um": stage.sigma_table(),
+        "sigma_um": stage.sigma_table(stage=settings.stage),
         "rejected_steps": {"per_study": rejected, "of_steps_each": {"/".join(job): int(np.asarray(r.result.status).size)
                                                                    for job, r in runs.items()}},
         "initial_rms_um": {kind: float(problem.rms(truth_jit(u))) * 1e6 for kind, u in inits.items()},
         "studies": studies,
         "findings": judged,
+        "hypothesis": hypothesis_verdict,
         "settings": {**settings._asdict(), "compare_c": list(COMPARE_C), "after_iterations": k_after,
                      "figures": list(FIGURES), "seconds": round(time.perf_counter() - start, 1),
                      "seconds_per_study": timings, "jaxilc": jaxilc.__version__},
@@ -191,4 +204,7 @@ def print_summary(results: dict) -> None:
               "jaxilc.Status): " + ", ".join(f"{job} {n} of {total[job]}" for job, n in rejected.items()))
     for f in results["findings"]:
         print(f"[{'reproduced' if f['reproduced'] else 'NOT reproduced':>14s}] {f['finding']}\n{'':17s}{f['evidence']}")
+    h = results["hypothesis"]
+    print(f"\nthe paper's hypothesis on the {results['settings']['stage']} stage, '{h['hypothesis']}': "
+          f"{'holds' if h['holds'] else 'does not hold'}\n{'':17s}{h['evidence']}")
     print(f"\n{results['settings']['seconds']:.0f} s in all")

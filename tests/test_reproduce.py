@@ -124,6 +124,27 @@ def test_findings_follow_the_figures():
     assert stage.findings(two_earlier, finals, spreads, grid)[2]["reproduced"] is True
 
 
+def test_the_hypothesis_is_the_lm_rules_turned_round():
+    K = np.arange(11)
+    fast, slow = 1e-4 * (0.5 ** K + 0.2), 1e-4 * (0.8 ** K + 0.25)
+    band = lambda m, w=0.05: {"median": m, "lo": (1 - w) * m, "hi": (1 + w) * m}
+    verdict = stage.hypothesis({"LM": band(slow), "NL1": band(fast)})  # NL1 lower and faster
+    assert (verdict["holds"], verdict["faster"], verdict["lower"]) == (True, True, True)
+    assert verdict["hypothesis"] == stage.HYPOTHESIS
+    verdict = stage.hypothesis({"LM": band(fast), "NL1": band(slow)})
+    assert (verdict["holds"], verdict["faster"], verdict["lower"]) == (False, False, False)
+    # NL1 there two iterations earlier, to the same floor: faster, not lower
+    two_earlier = {"NL1": band(np.r_[fast[2:], fast[-1], fast[-1]]), "LM": band(fast)}
+    verdict = stage.hypothesis(two_earlier)
+    assert (verdict["holds"], verdict["faster"], verdict["lower"]) == (True, True, False)
+    one_earlier = {"NL1": band(np.r_[fast[1:], fast[-1]]), "LM": band(fast)}
+    assert stage.hypothesis(one_earlier)["holds"] is False
+    # lower by 10 %, the bands apart, reached at the same iteration as LM's 5 % band
+    lower = {"NL1": band(0.9 * slow, 0.001), "LM": band(slow, 0.001)}
+    verdict = stage.hypothesis(lower)
+    assert verdict["lower"] is True and verdict["holds"] is True
+
+
 def test_the_commands_compile_cache_is_the_folder_given_or_off(monkeypatch, tmp_path):
     import jax
 

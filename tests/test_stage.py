@@ -169,3 +169,36 @@ def test_simulator_jacobian_is_finite_and_matches_finite_differences():
 def test_simulator_rejects_unphysical_parameters(change, match):
     with pytest.raises(ValueError, match=match):
         stage.simulator(stage.StageParams()._replace(**change))
+
+
+def test_the_hammerstein_stage_is_its_formula():
+    # y = u + h * (A tanh(du/dt / v_eps)), h of unit sum over 80 lags: at rest nothing, in a
+    # steady ramp the offset A tanh(v / v_eps) once the ramp is 80 samples old, causal and odd
+    A, v_eps = 600e-6, 5e-3
+    plant = jax.jit(stage.hammerstein(A, v_eps))
+    n, dt = 200, stage.DT
+    rest = jnp.full((n, 2), 3e-3)
+    np.testing.assert_array_equal(plant(rest), rest)
+    v = jnp.array([2e-3, -7e-3])  # m/s
+    start = 50
+    u = rest + jnp.clip(jnp.arange(n) - start, 0, None)[:, None] * dt * v[None, :]
+    offset = np.asarray(plant(u) - u)
+    np.testing.assert_array_equal(offset[: start + 1], 0.0)
+    np.testing.assert_allclose(offset[start + 80:], np.broadcast_to(A * np.tanh(v / v_eps), (n - start - 80, 2)),
+                               rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(plant(-u) + u, -offset, atol=1e-18)
+    bumped = u.at[120].add(1e-5)
+    assert np.all(np.asarray(plant(bumped) - plant(u))[:120] == 0)
+    np.testing.assert_array_equal(stage.plant("hammerstein")(u), plant(u))
+    np.testing.assert_array_equal(stage.plant("precision")(u), stage.simulator()(u))
+
+
+def test_stages_and_the_hammerstein_parameters_are_checked():
+    for call in (lambda: stage.plant("ballscrew"), lambda: stage.load_model("lm", stage="ballscrew"),
+                 lambda: stage.initial_input("refined", stage="ballscrew"), lambda: stage.machine("nl2", "ballscrew")):
+        with pytest.raises(ValueError, match="stage must be one of"):
+            call()
+    for kwargs, name in (({"amplitude": 0.0}, "amplitude"), ({"hz": -1.0}, "hz"), ({"zeta": 1.0}, "zeta"),
+                         ({"lags": 0}, "lags")):
+        with pytest.raises(ValueError, match=name):
+            stage.hammerstein(**kwargs)

@@ -15,10 +15,11 @@ from jaxilc.stage._data import HELD_OUT, family_references
 
 
 @pytest.mark.parametrize("name", stage.MODELS)
-def test_shipped_models_load_and_run_without_training(name):
-    model = stage.load_model(name)
+@pytest.mark.parametrize("which", stage.STAGES)
+def test_shipped_models_load_and_run_without_training(name, which):
+    model = stage.load_model(name, stage=which)
     u = family_references(HELD_OUT[0], 99, 1)[0]  # a family never trained on
-    y, truth = jax.jit(model)(u), jax.jit(stage.simulator())(u)
+    y, truth = jax.jit(model)(u), jax.jit(stage.plant(which))(u)
     assert y.shape == (314, 2) and bool(jnp.all(jnp.isfinite(y)))
     # a prediction of the stage: closer to what it does than the reference is (NL: far closer)
     error, raw = float(jnp.std(y - truth)), float(jnp.std(u - truth))
@@ -55,6 +56,14 @@ def test_sigma_table_ordering_of_the_shipped_models():
     assert sigma["nl2"]["held_out"] < sigma["nl1"]["held_out"]
 
 
+def test_on_the_hammerstein_stage_the_window_mlps_are_far_better_than_lm():
+    # the stage made for the paper's hypothesis: its nonlinearity is all inside NL1's window
+    sigma = stage.sigma_table(stage="hammerstein")
+    for part in ("trained", "held_out"):
+        assert sigma["lm"][part] > 5 * sigma["nl1"][part], part
+        assert sigma["lm"][part] > 5 * sigma["nl2"][part], part
+
+
 def test_errors_along_a_runs_inputs_are_each_pairs_sigma_per_input():
     u0 = stage.initial_input("constant_velocity")
     u = jnp.stack([jnp.stack([u0, 0.9 * u0, u0 + 1e-4])] * 2)  # (2 realizations, 3 iterates, N, 2)
@@ -72,7 +81,7 @@ def test_errors_along_a_runs_inputs_are_each_pairs_sigma_per_input():
 
 def test_saved_and_loaded_weights_give_identical_outputs(tmp_path):
     u = stage.letter_r(64)
-    lm = _models.read_lm(_models.WEIGHTS_DIR / "lm.npz")
+    lm = _models.read_lm(stage.weights_dir() / "lm.npz")
     mlp = stage.load_mlp("nl1")
     _models.save_lm(tmp_path / "lm.npz", lm)
     _models.save_mlp(tmp_path / "nl1.npz", mlp, _models.DEFAULT_TRAINING.hidden, {})
@@ -83,10 +92,10 @@ def test_saved_and_loaded_weights_give_identical_outputs(tmp_path):
 def test_missing_or_corrupt_weights_say_how_to_regenerate(tmp_path):
     with pytest.raises(FileNotFoundError, match="jaxilc train"):
         stage.load_model("lm", tmp_path)
-    shutil.copy(_models.WEIGHTS_DIR / "lm.npz", tmp_path / "lm.npz")
+    shutil.copy(stage.weights_dir() / "lm.npz", tmp_path / "lm.npz")
     with pytest.raises(FileNotFoundError, match="missing.*jaxilc train"):
         stage.load_model("nl2", tmp_path)
-    data = (_models.WEIGHTS_DIR / "nl2.npz").read_bytes()
+    data = (stage.weights_dir() / "nl2.npz").read_bytes()
     (tmp_path / "nl2.npz").write_bytes(data[: len(data) // 2])  # truncated
     with pytest.raises(ValueError, match="corrupt.*jaxilc train"):
         stage.load_model("nl2", tmp_path)
@@ -95,7 +104,7 @@ def test_missing_or_corrupt_weights_say_how_to_regenerate(tmp_path):
     (tmp_path / "nl2.npz").write_bytes(bytes(flipped))
     with pytest.raises(ValueError, match="corrupt"):
         stage.load_model("nl2", tmp_path)
-    shutil.copy(_models.WEIGHTS_DIR / "nl1.npz", tmp_path / "nl2.npz")  # the wrong window
+    shutil.copy(stage.weights_dir() / "nl1.npz", tmp_path / "nl2.npz")  # the wrong window
     with pytest.raises(ValueError, match="window 80"):
         stage.load_model("nl2", tmp_path)
 

@@ -1,6 +1,7 @@
-"""The precision-motion-stage case study: simulator, letter-'r' target, the paper's problem,
-the trained models LM/NL1/NL2, the three initial inputs, the paper's study (settings,
-jobs, the rules that judge its findings; :mod:`jaxilc.reproduce` writes its files) and
+"""The precision-motion-stage case study: simulator (and a second, Hammerstein stage:
+:data:`STAGES`), letter-'r' target, the paper's problem, each stage's trained models
+LM/NL1/NL2, the three initial inputs, the paper's study (settings, jobs, the rules that judge
+its findings and the paper's hypothesis; :mod:`jaxilc.reproduce` writes its files) and
 tuning on the letter (:func:`tune_letter`; :mod:`jaxilc.tune_letter` writes its files).
 
 Examples:
@@ -22,6 +23,7 @@ from jaxilc.stage._models import sigma_table as sigma_table
 from jaxilc.stage._models import train_models as train_models
 from jaxilc.stage._paper import COMPARE_C as COMPARE_C
 from jaxilc.stage._paper import FULL as FULL
+from jaxilc.stage._paper import HYPOTHESIS as HYPOTHESIS
 from jaxilc.stage._paper import QUICK as QUICK
 from jaxilc.stage._paper import TRUTHS as TRUTHS
 from jaxilc.stage._paper import Settings as Settings
@@ -29,11 +31,17 @@ from jaxilc.stage._paper import Studies as Studies
 from jaxilc.stage._paper import c_verdict as c_verdict
 from jaxilc.stage._paper import check_settings as check_settings
 from jaxilc.stage._paper import findings as findings
+from jaxilc.stage._paper import hypothesis as hypothesis
 from jaxilc.stage._paper import machine as machine
 from jaxilc.stage._paper import run_studies as run_studies
+from jaxilc.stage._paper import study as study
 from jaxilc.stage._simulator import DT as DT
 from jaxilc.stage._simulator import StageParams as StageParams
 from jaxilc.stage._simulator import simulator as simulator
+from jaxilc.stage._stages import STAGES as STAGES
+from jaxilc.stage._stages import hammerstein as hammerstein
+from jaxilc.stage._stages import plant as plant
+from jaxilc.stage._stages import weights_dir as weights_dir
 from jaxilc.stage._target import TARGET_ROUNDING as TARGET_ROUNDING
 from jaxilc.stage._target import TARGET_SCALE as TARGET_SCALE
 from jaxilc.stage._target import WORKSPACE as WORKSPACE

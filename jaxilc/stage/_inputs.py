@@ -10,6 +10,7 @@ import jax.numpy as jnp
 
 from jaxilc._checks import check_int
 from jaxilc.stage._simulator import DT
+from jaxilc.stage._stages import check_stage, weights_dir
 from jaxilc.stage._target import TARGET_ROUNDING, TARGET_SCALE, round_corners
 
 INITIAL_INPUTS = ("constant_velocity", "time_optimal", "refined")
@@ -19,8 +20,10 @@ REFINE_TUBES = (1e-3, 500e-6, 300e-6, 200e-6, 150e-6, 120e-6, 100e-6, 80e-6, 60e
 REFINE_ITERATIONS = 4  #: full SQP steps of the offline refinement on NL1 inside each bound
 
 
-def initial_input(kind: str, n: int = 314, *, scale: float = TARGET_SCALE, rounding: float = TARGET_ROUNDING) -> jax.Array:
-    """An initial input ``u0 (n, 2)`` for :func:`~jaxilc.stage.problem` ``(n, scale=, rounding=)``:
+def initial_input(kind: str, n: int = 314, *, scale: float = TARGET_SCALE, rounding: float = TARGET_ROUNDING,
+                  stage: str = "precision") -> jax.Array:
+    """An initial input ``u0 (n, 2)`` for :func:`~jaxilc.stage.problem` ``(n, scale=, rounding=)``,
+    planned with ``stage``'s models (one of :data:`~jaxilc.stage.STAGES`):
 
     - ``"constant_velocity"``: the target Ξ itself (the letter at constant path speed);
     - ``"time_optimal"``: the same path, feedrate-planned within the v/a/j limits (slow on
@@ -42,7 +45,7 @@ def initial_input(kind: str, n: int = 314, *, scale: float = TARGET_SCALE, round
     if kind not in INITIAL_INPUTS:
         raise ValueError(f"initial input kind must be one of {INITIAL_INPUTS}, got {kind!r}")
     n = check_int(n, "n", 8)
-    return _initial_input(kind, n, float(scale), float(rounding))
+    return _initial_input(kind, n, float(scale), float(rounding), check_stage(stage))
 
 
 def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_ITERATIONS, v_max=2.0, a_max=2.0):
@@ -95,7 +98,7 @@ def refine(u0, model, jacobian, path, *, tubes=REFINE_TUBES, iterations=REFINE_I
 
 
 @functools.cache
-def _initial_input(kind: str, n: int, scale: float, rounding: float) -> jax.Array:
+def _initial_input(kind: str, n: int, scale: float, rounding: float, stage: str) -> jax.Array:
     from jaxilc.stage import _models
     from jaxilc.stage._planner import time_optimal
     from jaxilc.stage._target import problem
@@ -104,7 +107,7 @@ def _initial_input(kind: str, n: int, scale: float, rounding: float) -> jax.Arra
     if kind == "constant_velocity":
         return prob.target
     if kind == "time_optimal":
-        lm = _models.read_lm(_models.WEIGHTS_DIR / "lm.npz")
+        lm = _models.read_lm(weights_dir(stage) / "lm.npz")
         static = jnp.sum(lm.H, axis=0)  # the response to an input held still
         dynamic = jax.jit(lambda u: u + lm(u) - (u @ static.T + lm.c[None, :]))
         limits = {"dt": prob.dt, "v_max": float(prob.v_max), "a_max": float(prob.a_max), "j_max": float(prob.j_max)}
@@ -115,6 +118,6 @@ def _initial_input(kind: str, n: int, scale: float, rounding: float) -> jax.Arra
             except ValueError:  # the lap does not fit in n samples yet: round more
                 continue
         raise RuntimeError(f"no rounding in {ROUNDING_WIDTHS} lets a lap fit in n = {n} samples")
-    u, _ = refine(_initial_input("time_optimal", n, scale, rounding), _models.load_model("nl1"), _models.load_jacobian("nl1"), prob.target,
-                  v_max=float(prob.v_max), a_max=float(prob.a_max))
+    u, _ = refine(_initial_input("time_optimal", n, scale, rounding, stage), _models.load_model("nl1", stage=stage),
+                  _models.load_jacobian("nl1", stage=stage), prob.target, v_max=float(prob.v_max), a_max=float(prob.a_max))
     return u

@@ -11,8 +11,10 @@ Training and validation data come from the families of :mod:`jaxilc.stage._data`
 :data:`~jaxilc.stage._data.HELD_OUT`; :func:`sigma_table` reports σ on fresh trajectories
 of every family, the held-out ones included.
 
-The weights live in ``jaxilc/stage/weights/*.npz`` (``python -m jaxilc.stage.train`` or
-``jaxilc train`` regenerates them from the seeded data); nothing trains at import or run time.
+Each stage of :data:`~jaxilc.stage.STAGES` has its own three models, trained the same way on
+its own data; the weights live in ``jaxilc/stage/weights/<stage>/*.npz`` (``jaxilc train
+[--stage NAME]`` or ``python -m jaxilc.stage.train`` regenerates them from the seeded data);
+nothing trains at import or run time.
 """
 
 from __future__ import annotations
@@ -39,13 +41,13 @@ from jaxilc.models import (
     windowed_jacobian,
 )
 from jaxilc.stage import _data
-from jaxilc.stage._simulator import checked_plant, simulator
+from jaxilc.stage._simulator import checked_plant
+from jaxilc.stage._stages import plant, weights_dir
 
-WEIGHTS_DIR = Path(__file__).parent / "weights"
 MODELS = ("lm", "nl1", "nl2")
 WINDOWS = {"nl1": 80, "nl2": 200}  #: input-history window of each NL model, samples
 _FORMAT = 1
-_REGENERATE = "regenerate the shipped weights with `jaxilc train` (or `python -m jaxilc.stage.train`)"
+_REGENERATE = "regenerate the shipped weights with `jaxilc train [--stage NAME]` (or `python -m jaxilc.stage.train`)"
 
 
 class TrainingSettings(NamedTuple):
@@ -157,10 +159,15 @@ def _load(name: str, directory: Path):
     return checked_plant(as_plant(mlp, base=_tracks), f"nonlinear model {name.upper()} ({mlp.window}-sample window)")
 
 
-def load_model(name: str, directory: str | Path | None = None):
-    """The trained model ``name`` (``"lm"``, ``"nl1"`` or ``"nl2"``) as a pure function
-    ``u (N, 2) -> y (N, 2)`` in metres, from the shipped weights (or ``directory``)."""
-    return _load(_check_name(name), Path(directory) if directory is not None else WEIGHTS_DIR)
+def _folder(directory, stage: str) -> Path:
+    return Path(directory) if directory is not None else weights_dir(stage)
+
+
+def load_model(name: str, directory: str | Path | None = None, *, stage: str = "precision"):
+    """The trained model ``name`` (``"lm"``, ``"nl1"`` or ``"nl2"``) of ``stage`` (one of
+    :data:`~jaxilc.stage.STAGES`) as a pure function ``u (N, 2) -> y (N, 2)`` in metres,
+    from the shipped weights (or those in ``directory``)."""
+    return _load(_check_name(name), _folder(directory, stage))
 
 
 @functools.cache
@@ -171,37 +178,39 @@ def _jacobian(name: str, directory: Path):
     return windowed_jacobian(read_mlp(directory / f"{name}.npz"), base=_tracks, base_jacobian=_tracks_jacobian)
 
 
-def load_jacobian(name: str, directory: str | Path | None = None):
-    """The exact Jacobian ``u -> F (2N, 2N)`` of :func:`load_model` ``(name)``, for
-    ``jaxilc.SQPILC(..., jacobian=...)``: for NL1/NL2 it is built from the MLP's per-sample
-    window derivatives (:func:`jaxilc.models.windowed_jacobian`), hundreds of times cheaper
-    than ``jax.jacfwd`` over the whole trajectory."""
-    return _jacobian(_check_name(name), Path(directory) if directory is not None else WEIGHTS_DIR)
+def load_jacobian(name: str, directory: str | Path | None = None, *, stage: str = "precision"):
+    """The exact Jacobian ``u -> F (2N, 2N)`` of :func:`load_model` ``(name, directory,
+    stage=stage)``, for ``jaxilc.SQPILC(..., jacobian=...)``: for NL1/NL2 it is built from the
+    MLP's per-sample window derivatives (:func:`jaxilc.models.windowed_jacobian`), hundreds
+    of times cheaper than ``jax.jacfwd`` over the whole trajectory."""
+    return _jacobian(_check_name(name), _folder(directory, stage))
 
 
-def load_mlp(name: str, directory: str | Path | None = None) -> WindowedMLP:
+def load_mlp(name: str, directory: str | Path | None = None, *, stage: str = "precision") -> WindowedMLP:
     """The NNX module behind NL1 or NL2 (its prediction of the tracking error ``y − u``)."""
     if name not in WINDOWS:
         raise ValueError(f"name must be one of {tuple(WINDOWS)}, got {name!r}")
-    return read_mlp((Path(directory) if directory is not None else WEIGHTS_DIR) / f"{name}.npz")
+    return read_mlp(_folder(directory, stage) / f"{name}.npz")
 
 
-def held_out_set(family: str, settings: TrainingSettings = DEFAULT_TRAINING) -> _data.Dataset:
+def held_out_set(family: str, settings: TrainingSettings = DEFAULT_TRAINING, stage: str = "precision") -> _data.Dataset:
     """Fresh trajectories of ``family`` (acceleration ≤ 3 m/s², a seed no training set uses)
-    and the simulator's noiseless outputs."""
-    return _data.split("test", settings.seed, settings.sizes[2], families=(family,), noise_std=0.0)
+    and ``stage``'s noiseless outputs."""
+    return _data.split("test", settings.seed, settings.sizes[2], families=(family,), noise_std=0.0, plant=plant(stage))
 
 
-def sigma_table(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING) -> dict:
-    """σ, the standard deviation of each model's prediction error against the simulator, in
-    micrometres, per family of references: ``{"lm": {"band_limited": …, …}, "nl1": …,
-    "nl2": …}``, each on fresh trajectories (a seed no training set uses); the families of
-    :data:`~jaxilc.stage._data.HELD_OUT` were never trained on. Each model also has
-    ``"trained"`` and ``"held_out"``: σ pooled over those families."""
-    sets = {f: held_out_set(f, settings) for f in _data.FAMILIES}
+def sigma_table(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING, *,
+                stage: str = "precision") -> dict:
+    """σ, the standard deviation of each model's prediction error against ``stage``'s machine
+    (for ``"precision"``, the simulator), in micrometres, per family of references: ``{"lm":
+    {"band_limited": …, …}, "nl1": …, "nl2": …}``, each on fresh trajectories (a seed no
+    training set uses); the families of :data:`~jaxilc.stage._data.HELD_OUT` were never
+    trained on. Each model also has ``"trained"`` and ``"held_out"``: σ pooled over those
+    families. The models are ``stage``'s shipped ones, or those in ``directory``."""
+    sets = {f: held_out_set(f, settings, stage) for f in _data.FAMILIES}
     table = {}
     for name in MODELS:
-        model = jax.jit(jax.vmap(load_model(name, directory)))
+        model = jax.jit(jax.vmap(load_model(name, directory, stage=stage)))
         errors = {f: np.asarray(model(u) - y) for f, (u, y) in sets.items()}
         row = {f: float(np.std(e)) * 1e6 for f, e in errors.items()}
         for label, held in (("trained", False), ("held_out", True)):
@@ -212,33 +221,33 @@ def sigma_table(directory: str | Path | None = None, settings: TrainingSettings 
 
 
 PAIRS_ALONG = (("lm", "stage"), ("nl1", "stage"), ("nl2", "stage"), ("lm", "nl2"), ("nl1", "nl2"))
-"""The (model, reference) pairs of :func:`errors_along`: each model against the simulator,
-and the derivative models against NL2, the study's machine."""
+"""The (model, reference) pairs of :func:`errors_along`: each model against the stage's
+machine, and the derivative models against NL2, the study's machine."""
 
 
-def errors_along(u, directory: str | Path | None = None) -> dict:
+def errors_along(u, directory: str | Path | None = None, *, stage: str = "precision") -> dict:
     r"""σ of each model's prediction error on the inputs ``u`` ``(..., N, 2)`` that a study
     applied (e.g. ``result.u``, every iterate of every realization): for each pair
     ``(model, reference)`` of :data:`PAIRS_ALONG`, the standard deviation over samples and
     axes of ``model(u) − reference(u)`` per input, in micrometres, shaped like ``u``'s
-    leading axes (``"stage"`` is the noise-free simulator). The σ of :func:`sigma_table` is
-    the same statistic on identification-like trajectories; this one is on the study's own
-    inputs, where the derivatives are used."""
+    leading axes (``"stage"`` is ``stage``'s noise-free machine, for ``"precision"`` the
+    simulator). The σ of :func:`sigma_table` is the same statistic on identification-like
+    trajectories; this one is on the study's own inputs, where the derivatives are used."""
     u = jnp.asarray(u)
     flat = u.reshape(-1, *u.shape[-2:])
-    outputs = {name: jax.jit(jax.vmap(load_model(name, directory)))(flat) for name in MODELS}
-    outputs["stage"] = jax.jit(jax.vmap(simulator()))(flat)
+    outputs = {name: jax.jit(jax.vmap(load_model(name, directory, stage=stage)))(flat) for name in MODELS}
+    outputs["stage"] = jax.jit(jax.vmap(plant(stage)))(flat)
     return {f"{a} - {b}": np.asarray(jnp.std(outputs[a] - outputs[b], axis=(1, 2))).reshape(u.shape[:-2]) * 1e6
             for a, b in PAIRS_ALONG}
 
 
 def train_models(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING,
-                 progress: bool = True) -> dict:
-    """Fit LM and train NL1 and NL2 from the seeded data of the trained families; write
-    their weights to ``directory`` (default: the package's). Returns per-model training
-    information."""
-    directory = Path(directory) if directory is not None else WEIGHTS_DIR
-    data = _data.splits(settings.seed, settings.sizes)
+                 progress: bool = True, *, stage: str = "precision") -> dict:
+    """Fit LM and train NL1 and NL2 from the seeded data of the trained families, measured on
+    ``stage``'s machine; write their weights to ``directory`` (default: ``stage``'s shipped
+    ones). Returns per-model training information."""
+    directory = _folder(directory, stage)
+    data = _data.splits(settings.seed, settings.sizes, plant=plant(stage))
     train_set, validation = data["train"], data["validation"]
     lm = fit_lifted_linear(train_set.u, train_set.y)
     save_lm(directory / "lm.npz", lm)

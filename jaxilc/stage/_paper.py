@@ -18,7 +18,7 @@ from jaxilc._checks import as_array, check_int, check_nonnegative
 from jaxilc.stage import _target
 from jaxilc.stage._inputs import INITIAL_INPUTS, initial_input
 from jaxilc.stage._models import load_jacobian, load_model
-from jaxilc.stage._simulator import simulator
+from jaxilc.stage._stages import check_stage, plant
 from jaxilc.stage._target import TARGET_ROUNDING, TARGET_SCALE
 
 TRUTHS = ("nl2", "stage")
@@ -38,6 +38,7 @@ class Settings(NamedTuple):
     eta0: float = 0.3  #: first step size, inferred (docs/reproduction.md, the regime sweep)
     noise_std: float = 5e-6  #: measurement noise per sample and axis, m (the regime sweep)
     truth: str = "nl2"
+    stage: str = "precision"  #: the stage whose models and machine the study uses (:data:`~jaxilc.stage.STAGES`)
     seed: int = 0
     scale: float = TARGET_SCALE  #: the letter's size, relative to 9 x 15 mm (:func:`jaxilc.stage.letter_r`)
     rounding: float = TARGET_ROUNDING  #: the letter's corner rounding, samples
@@ -65,12 +66,46 @@ def check_settings(settings: Settings) -> Settings:
         if getattr(settings, name) is not None:
             check_int(getattr(settings, name), name)
     _check_truth(settings.truth)
+    check_stage(settings.stage)
     return settings
 
 
 def _check_truth(truth: str) -> None:
     if truth not in TRUTHS:
         raise ValueError(f"truth must be one of {TRUTHS}, got {truth!r}")
+
+
+def _lower(curves: dict, a: str, b: str) -> tuple[bool, str]:
+    """Whether ``a``'s final median is lower than ``b``'s by :data:`LEVEL_MARGIN` or more with
+    their 5-95 % bands apart, and the evidence."""
+    fa, fb = curves[a]["median"][-1], curves[b]["median"][-1]
+    (a_lo, a_hi), (b_lo, b_hi) = ((curves[n]["lo"][-1], curves[n]["hi"][-1]) for n in (a, b))
+    lower_by = 1 - fa / fb
+    apart = a_hi < b_lo or b_hi < a_lo
+    return bool(lower_by >= LEVEL_MARGIN and a_hi < b_lo), (
+        f"final median rms {a} {fa * 1e6:.2f} um vs {b} {fb * 1e6:.2f} um: {a} "
+        f"{'lower' if lower_by >= 0 else 'higher'} by {abs(100 * lower_by):.1f} % (lower counts at "
+        f"{100 * LEVEL_MARGIN:.0f} % or more with the 5-95 % bands apart); the bands "
+        f"{'do not overlap' if apart else 'overlap'} ({a} {a_lo * 1e6:.2f}-{a_hi * 1e6:.2f}, {b} "
+        f"{b_lo * 1e6:.2f}-{b_hi * 1e6:.2f} um)")
+
+
+def _reach(curves: dict) -> tuple[float, dict]:
+    """5 % above the best final median, and the first iteration at which each median is
+    there (None: never)."""
+    near = 1.05 * min(c["median"][-1] for c in curves.values())
+    return near, {name: int(np.argmax(c["median"] <= near)) if np.any(c["median"] <= near) else None
+                  for name, c in curves.items()}
+
+
+def _faster(curves: dict, a: str, b: str) -> tuple[bool, str]:
+    """Whether ``a``'s median gets within 5 % of the better final value :data:`SPEED_MARGIN`
+    or more iterations before ``b``'s (or ``b``'s never does), and the evidence."""
+    near, reach = _reach({a: curves[a], b: curves[b]})
+    ok = reach[a] is not None and (reach[b] is None or reach[a] + SPEED_MARGIN <= reach[b])
+    return bool(ok), (f"iterations until the median rms is within 5 % of the better final value ({near * 1e6:.2f} "
+                      f"um): {a} {reach[a]}, {b} {reach[b]} (None: never; faster counts {SPEED_MARGIN} or more "
+                      "iterations earlier)")
 
 
 def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: dict) -> list:
@@ -80,28 +115,14 @@ def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: 
     ``k_last`` iterations for each ``c``."""
     lm, nl1 = curves_xi["LM"]["median"], curves_xi["NL1"]["median"]
     ratio = max(lm[-1], nl1[-1]) / min(lm[-1], nl1[-1])
-    lower_by = 1 - lm[-1] / nl1[-1]
-    (lm_lo, lm_hi), (nl1_lo, nl1_hi) = ((curves_xi[n]["lo"][-1], curves_xi[n]["hi"][-1]) for n in ("LM", "NL1"))
-    apart = lm_hi < nl1_lo or nl1_hi < lm_lo
-    near = 1.05 * min(lm[-1], nl1[-1])
-    reach = {name: int(np.argmax(c <= near)) if np.any(c <= near) else None for name, c in (("LM", lm), ("NL1", nl1))}
-    faster = reach["LM"] is not None and (reach["NL1"] is None or reach["LM"] + SPEED_MARGIN <= reach["NL1"])
+    lower, lower_evidence = _lower(curves_xi, "LM", "NL1")
+    faster, faster_evidence = _faster(curves_xi, "LM", "NL1")
     findings = [
         {"finding": "LM and NL1 derivatives converge to the same order of magnitude",
          "reproduced": bool(ratio < 10),
          "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um, NL1 {nl1[-1] * 1e6:.2f} um (ratio {ratio:.2f})"},
-        {"finding": "LM converges to a lower error than NL1",
-         "reproduced": bool(lower_by >= LEVEL_MARGIN and lm_hi < nl1_lo),
-         "evidence": f"final median rms LM {lm[-1] * 1e6:.2f} um vs NL1 {nl1[-1] * 1e6:.2f} um: LM "
-         f"{'lower' if lower_by >= 0 else 'higher'} by {abs(100 * lower_by):.1f} % (reproduced when lower by "
-         f"{100 * LEVEL_MARGIN:.0f} % or more with the 5-95 % bands apart); the bands "
-         f"{'do not overlap' if apart else 'overlap'} (LM {lm_lo * 1e6:.2f}-{lm_hi * 1e6:.2f}, NL1 "
-         f"{nl1_lo * 1e6:.2f}-{nl1_hi * 1e6:.2f} um)"},
-        {"finding": "LM converges faster than NL1",
-         "reproduced": bool(faster),
-         "evidence": f"iterations until the median rms is within 5 % of the better final value ({near * 1e6:.2f} um): "
-         f"LM {reach['LM']}, NL1 {reach['NL1']} (None: never; reproduced when LM gets there {SPEED_MARGIN} or more "
-         "iterations earlier)"},
+        {"finding": "LM converges to a lower error than NL1", "reproduced": lower, "evidence": lower_evidence},
+        {"finding": "LM converges faster than NL1", "reproduced": faster, "evidence": faster_evidence},
     ]
     finals = dict(finals_by_init)
     lo_name, hi_name = min(finals, key=finals.get), max(finals, key=finals.get)
@@ -138,11 +159,31 @@ def c_verdict(c, first, last, k_first: int, k_last: int) -> tuple[bool, str]:
                 f"larger c worse: {high_loses})")
 
 
-def machine(truth: str):
-    """The plant that plays the machine: ``"nl2"`` (the trained NL2) or ``"stage"`` (the
-    physics simulator)."""
+HYPOTHESIS = ("a system with more pronounced nonlinearities would experience faster convergence with ILC steps "
+              "relying on the nonlinear model")  #: the paper's words (its conclusion)
+
+
+def hypothesis(curves_xi: dict) -> dict:
+    """The paper's hypothesis (:data:`HYPOTHESIS`) judged on one stage, with the rules and
+    margins of the LM-over-NL1 findings turned round: it holds when NL1's derivatives
+    converge faster than LM's (its median within 5 % of the better final value
+    :data:`SPEED_MARGIN` or more iterations earlier) or to a lower error (by
+    :data:`LEVEL_MARGIN`, the 5-95 % bands apart). ``curves_xi``: LM/NL1 bands from the
+    constant-velocity start. Returns ``{"hypothesis", "holds", "faster", "lower", "reach",
+    "evidence"}`` (``reach``: the iteration at which each median gets within 5 % of the better
+    final value, None for never)."""
+    faster, faster_evidence = _faster(curves_xi, "NL1", "LM")
+    lower, lower_evidence = _lower(curves_xi, "NL1", "LM")
+    return {"hypothesis": HYPOTHESIS, "holds": faster or lower, "faster": faster, "lower": lower,
+            "reach": _reach({n: curves_xi[n] for n in ("LM", "NL1")})[1],
+            "evidence": f"NL1 faster: {faster} ({faster_evidence}); NL1 lower: {lower} ({lower_evidence})"}
+
+
+def machine(truth: str, stage: str = "precision"):
+    """The plant that plays the machine: ``"nl2"`` (``stage``'s trained NL2) or ``"stage"``
+    (``stage``'s own machine: for ``"precision"``, the physics simulator)."""
     _check_truth(truth)
-    return load_model("nl2") if truth == "nl2" else simulator()
+    return load_model("nl2", stage=stage) if truth == "nl2" else plant(stage)
 
 
 def _row(res, i: int):
@@ -169,40 +210,52 @@ class Studies(NamedTuple):
     timings: dict
 
 
+def study(settings: Settings, derivatives: str, start: str = "constant_velocity", c=None):
+    """One study of the paper's protocol under ``settings`` (checked here): NL2 (or the
+    stage's machine, ``settings.truth``) plays the machine, ``derivatives`` (``"LM"``, with
+    its Jacobian kept, or ``"NL1"``) supplies them, from the initial input ``start`` (one of
+    :data:`~jaxilc.stage.INITIAL_INPUTS`, applied as it is) over the exponents ``c``
+    (default ``(settings.c,)``). Returns the :class:`jaxilc.StudyResult`, one row per ``c``."""
+    import jaxilc
+
+    settings = check_settings(settings)
+    if derivatives not in ("LM", "NL1"):
+        raise ValueError(f"derivatives must be 'LM' or 'NL1', got {derivatives!r}")
+    letter = {"scale": settings.scale, "rounding": settings.rounding}
+    name = derivatives.lower()
+    c = (settings.c,) if c is None else tuple(c)
+    policy = jaxilc.SQPILC(_target.problem(**letter), load_model(name, stage=settings.stage),
+                           step_size=jaxilc.power_decay(settings.eta0, settings.c),
+                           jacobian=load_jacobian(name, stage=settings.stage), constant_jacobian=name == "lm",
+                           solver=jaxilc.QPSolver("auto", max_active=settings.max_active),
+                           feasible_start=False)  # the paper's protocol: each start applied as it is
+    return jaxilc.study(policy, machine(settings.truth, settings.stage),
+                        initial_input(start, **letter, stage=settings.stage), iterations=settings.iterations,
+                        realizations=settings.realizations, noise_std=settings.noise_std, seed=settings.seed,
+                        over=(lambda p: p.step_size.c, np.asarray(c)), width=settings.width)
+
+
 def run_studies(settings: Settings, progress: bool = True) -> Studies:
     """Every study of the paper's figures, for ``settings`` (checked here)."""
     import tqdm
 
-    import jaxilc
-
     settings = check_settings(settings)
     say = tqdm.tqdm.write if progress else (lambda *_: None)
     letter = {"scale": settings.scale, "rounding": settings.rounding}
-    problem = _target.problem(**letter)
-    truth = machine(settings.truth)
-    models = {"LM": load_model("lm"), "NL1": load_model("nl1")}
-    jacobians = {"LM": load_jacobian("lm"), "NL1": load_jacobian("nl1")}
-    say("initial inputs: constant velocity, time-optimal (LM), refined (NL1) ...")
-    inits = {kind: initial_input(kind, **letter) for kind in INITIAL_INPUTS}
-    K, R = settings.iterations, settings.realizations
-    solver = jaxilc.QPSolver("auto", max_active=settings.max_active)
+    say(f"{settings.stage} stage; initial inputs: constant velocity, time-optimal (LM), refined (NL1) ...")
+    inits = {kind: initial_input(kind, **letter, stage=settings.stage) for kind in INITIAL_INPUTS}
 
     # every LM study sweeps the whole grid of exponents, so that all three share one
     # compilation (LM's QPs cost little); the comparison studies keep the row of c, and the
     # time-optimal one's whole grid is the c-grid figure's
     grid_c = tuple(sorted({settings.c, *settings.c_grid, *COMPARE_C}))
-    jobs = [("init_xi", name, "constant_velocity") for name in models]
-    jobs += [("inits", name, kind) for name in models for kind in ("time_optimal", "refined")]
+    jobs = [("init_xi", name, "constant_velocity") for name in ("LM", "NL1")]
+    jobs += [("inits", name, kind) for name in ("LM", "NL1") for kind in ("time_optimal", "refined")]
     runs, timings = {}, {}
     for group, name, kind in tqdm.tqdm(jobs, desc="studies", unit="study", disable=not progress):
         t0 = time.perf_counter()
         cs = grid_c if name == "LM" else (settings.c,)
-        policy = jaxilc.SQPILC(problem, models[name], step_size=jaxilc.power_decay(settings.eta0, settings.c),
-                               jacobian=jacobians[name], constant_jacobian=name == "LM", solver=solver,
-                               feasible_start=False)  # the paper's protocol: each start applied as it is
-        res = jaxilc.study(policy, truth, inits[kind], iterations=K, realizations=R, noise_std=settings.noise_std,
-                           seed=settings.seed, over=(lambda p: p.step_size.c, np.asarray(cs)),
-                           width=settings.width)
+        res = study(settings, name, kind, cs)
         runs[group, name, kind] = _row(res, cs.index(settings.c))
         if (name, kind) == ("LM", "time_optimal"):
             runs["c_grid", name, kind] = res
@@ -211,4 +264,4 @@ def run_studies(settings: Settings, progress: bool = True) -> Studies:
             f"{runs[group, name, kind].summary.median[0, -1] * 1e6:.2f} um ({timings[f'{group}/{name}/{kind}']:.0f} s)")
     timings["c_grid/LM/time_optimal"] = 0.0
 
-    return Studies(problem, truth, inits, runs, timings)
+    return Studies(_target.problem(**letter), machine(settings.truth, settings.stage), inits, runs, timings)
