@@ -166,7 +166,11 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     grid_medians = {"c": c_vals, "first": at[f"after {k_first} iterations"]["median"], "k_first": k_first,
                     "last": at[f"after {k_last} iterations"]["median"], "k_last": k_last}
     judged = findings(curves_xi, finals, spreads, grid_medians)
-    hypothesis_verdict = hypothesis(curves_xi)
+    by_start = {"constant_velocity": curves_xi,
+                **{kind: {name: _band(runs["inits", name, kind].summary) for name in models}
+                   for kind in ("time_optimal", "refined")}}
+    hypothesis_verdict = {"hypothesis": stage.HYPOTHESIS,
+                          "per_start": {kind: hypothesis(curves) for kind, curves in by_start.items()}}
 
     say("prediction-error table ...")
     rejected = {"/".join(job): int(jaxilc.Status.rejected(r.result.status).sum()) for job, r in runs.items()}
@@ -205,6 +209,9 @@ def print_summary(results: dict) -> None:
     for f in results["findings"]:
         print(f"[{'reproduced' if f['reproduced'] else 'NOT reproduced':>14s}] {f['finding']}\n{'':17s}{f['evidence']}")
     h = results["hypothesis"]
-    print(f"\nthe paper's hypothesis on the {results['settings']['stage']} stage, '{h['hypothesis']}': "
-          f"{'holds' if h['holds'] else 'does not hold'}\n{'':17s}{h['evidence']}")
+    print(f"\nthe paper's hypothesis, '{h['hypothesis']}', on the {results['settings']['stage']} stage "
+          "(NL1's derivatives faster or lower than LM's):")
+    for kind, verdict in h["per_start"].items():
+        print(f"[{'holds' if verdict['holds'] else 'does not hold':>14s}] from the {kind.replace('_', '-')} start"
+              f"\n{'':17s}{verdict['evidence']}")
     print(f"\n{results['settings']['seconds']:.0f} s in all")

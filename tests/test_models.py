@@ -8,6 +8,7 @@ import pytest
 from jaxilc import stage
 from jaxilc.models import LiftedLinear, fit_lifted_linear
 from jaxilc.stage._data import (
+    COVERAGE,
     FAMILIES,
     HELD_OUT,
     family_references,
@@ -68,6 +69,26 @@ def test_reference_families_are_seeded_at_rest_and_within_limits(family):
     assert np.all(acc <= 3.0 + 1e-9) and np.all(acc > 0.1)
     assert np.all(np.abs(np.asarray(a)) <= 0.95 * 0.01 + 1e-12)  # inside 95 % of the workspace
     np.testing.assert_allclose(a[:, 1], a[:, 0], atol=1e-6)  # starts (nearly) at rest
+
+
+@pytest.mark.parametrize("family", COVERAGE)
+def test_coverage_families_start_abruptly_within_limits(family):
+    a = np.asarray(family_references(family, 1, 6))
+    np.testing.assert_array_equal(a, family_references(family, 1, 6))
+    acc = max_acceleration(a)
+    assert np.all(acc <= 3.0 + 1e-9) and np.all(acc > 0.1)
+    assert np.all(np.abs(a) <= 0.95 * 0.01 + 1e-12)
+    start_speed = np.linalg.norm(a[:, 1] - a[:, 0], axis=1) / stage.DT
+    assert np.all(start_speed > 1e-3)  # moving from the first sample on, like the study's start
+    speed = np.linalg.norm(np.diff(a, axis=1), axis=2) / stage.DT
+    if family == "constant_speed":  # one arc-length speed: the chord speed is that but on sharp turns
+        ratio = speed / np.median(speed, axis=1, keepdims=True)
+        assert np.all(np.mean(np.abs(ratio - 1) < 0.02, axis=1) > 0.9) and np.all(ratio < 1 + 1e-5)
+    else:  # most of its acceleration in the correction's 4-40 Hz band
+        acc = np.diff(a, n=2, axis=1)[:, 2:]
+        power = np.abs(np.fft.rfft(acc, axis=1)) ** 2
+        band = np.fft.rfftfreq(acc.shape[1], stage.DT) > 4.0
+        assert np.all(power[:, band].sum(axis=(1, 2)) > 0.8 * power.sum(axis=(1, 2)))
 
 
 def test_training_data_leave_the_held_out_families_out():

@@ -38,8 +38,12 @@ def test_quick_run_writes_every_figure_and_the_documented_results(quick_run):
     for finding in results["findings"]:
         assert set(finding) == {"finding", "reproduced", "evidence"} and isinstance(finding["reproduced"], bool)
     assert len(results["findings"]) == 5
+    assert set(results["hypothesis"]["per_start"]) == set(stage.INITIAL_INPUTS)
+    for verdict in results["hypothesis"]["per_start"].values():
+        assert verdict["holds"] == (verdict["faster"] or verdict["lower"])
     settings = results["settings"]
     assert settings["realizations"] == reproduce.QUICK.realizations and settings["truth"] == "nl2"
+    assert settings["stage"] == "precision"
     K = settings["iterations"]
     for curve in results["studies"]["error_vs_iteration_init_xi"].values():
         assert len(curve["median"]) == K + 1
@@ -66,6 +70,7 @@ def test_existing_results_are_not_overwritten_without_force(quick_run, capsys):
         (["--c=-0.5"], "c must be non-negative"),
         (["--c-grid", "0.2", "-1"], "c must be non-negative"),
         (["--truth", "nl3"], "invalid choice"),
+        (["--stage", "ballscrew"], "invalid choice"),
         (["--noise-std=-1e-6"], "non-negative"),
         (["--max-active", "0"], "max_active must be a positive integer"),
         (["--width", "0"], "width must be a positive integer"),
@@ -92,6 +97,24 @@ def test_the_simulator_plays_the_machine_of_a_study():
     assert res.summary.median[0, -1] < 0.5 * res.summary.median[0, 0]
     with pytest.raises(ValueError, match="truth must be one of"):
         stage.machine("nl3")
+
+
+def test_a_study_on_the_hammerstein_stage_uses_its_models_and_machine():
+    import jaxilc
+
+    settings = stage.FULL._replace(stage="hammerstein", truth="stage", realizations=1, iterations=2)
+    res = stage.study(settings, "NL1")
+    u0 = stage.initial_input("constant_velocity", stage="hammerstein")
+    assert np.all(res.result.status == jaxilc.Status.SOLVED)
+    problem = stage.problem()
+    assert res.result.rms[0, 0, 0] == pytest.approx(float(problem.rms(stage.hammerstein()(u0))), rel=1e-12)
+    assert res.summary.median[0, -1] < 0.7 * res.summary.median[0, 0]
+    # the study's first step is SQP-ILC's on the Hammerstein NL1, from the first measurement
+    policy = jaxilc.SQPILC(problem, stage.load_model("nl1", stage="hammerstein"), step_size=settings.eta0,
+                           jacobian=stage.load_jacobian("nl1", stage="hammerstein"), feasible_start=False)
+    noiseless = stage.study(settings._replace(noise_std=0.0), "NL1")
+    one = jaxilc.run(policy, stage.hammerstein(), u0, 1)
+    np.testing.assert_allclose(noiseless.result.u[0, 0, 1], one.u[1], rtol=0, atol=1e-12)
 
 
 def test_findings_follow_the_figures():
@@ -130,7 +153,7 @@ def test_the_hypothesis_is_the_lm_rules_turned_round():
     band = lambda m, w=0.05: {"median": m, "lo": (1 - w) * m, "hi": (1 + w) * m}
     verdict = stage.hypothesis({"LM": band(slow), "NL1": band(fast)})  # NL1 lower and faster
     assert (verdict["holds"], verdict["faster"], verdict["lower"]) == (True, True, True)
-    assert verdict["hypothesis"] == stage.HYPOTHESIS
+    assert verdict["reach"] == {"LM": None, "NL1": 7}
     verdict = stage.hypothesis({"LM": band(fast), "NL1": band(slow)})
     assert (verdict["holds"], verdict["faster"], verdict["lower"]) == (False, False, False)
     # NL1 there two iterations earlier, to the same floor: faster, not lower
@@ -139,6 +162,10 @@ def test_the_hypothesis_is_the_lm_rules_turned_round():
     assert (verdict["holds"], verdict["faster"], verdict["lower"]) == (True, True, False)
     one_earlier = {"NL1": band(np.r_[fast[1:], fast[-1]]), "LM": band(fast)}
     assert stage.hypothesis(one_earlier)["holds"] is False
+    # a dip to LM's floor at the first iteration, then up again, is not arriving faster
+    dip = {"NL1": band(np.r_[fast[0], fast[-1], 2 * fast[2:]]), "LM": band(fast)}
+    verdict = stage.hypothesis(dip)
+    assert verdict["reach"] == {"LM": 7, "NL1": None} and verdict["holds"] is False
     # lower by 10 %, the bands apart, reached at the same iteration as LM's 5 % band
     lower = {"NL1": band(0.9 * slow, 0.001), "LM": band(slow, 0.001)}
     verdict = stage.hypothesis(lower)

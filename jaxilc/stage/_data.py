@@ -18,6 +18,17 @@ its largest acceleration :math:`|\partial^2 u|` is a random fraction (in [0.2, 1
   a constant speed, slowed where the curvature would ask for more than 3 m/s², within a
   minimum-jerk profile from rest to rest over the trial (then scaled like the others).
 
+:data:`COVERAGE` adds two families shaped like what the study applies, for training data
+that cover it (not in the shipped models' training as yet):
+
+- ``constant_speed``: a ``letter_like`` polyline traced at constant path speed from the
+  first sample to the last, like the study's constant-velocity start: it starts (and
+  stops) abruptly;
+- ``iterate_like``: the same plus a correction with the spectrum of the ILC iterates:
+  per axis twelve sinusoids at random frequencies of 4–40 Hz (the band that the study's
+  jerk limit, 500 m/s³ at 2 m/s², leaves open) with equal acceleration amplitudes and
+  random phases, their largest acceleration a random 20–100 % of the path's.
+
 :data:`HELD_OUT` names the families the models never see in training; σ is reported on
 each family separately (:func:`jaxilc.stage.sigma_table`).
 """
@@ -38,6 +49,8 @@ WORKSPACE_HALF = 0.01  # m, the stage's usable half-width on each axis
 A_MAX = 3.0  #: the identification data's acceleration limit, m/s² (the paper's σ range)
 FAMILIES = ("band_limited", "multisine", "chirp", "point_to_point", "letter_like")
 HELD_OUT = ("letter_like",)  #: families never used in training or validation
+TRAINED = tuple(f for f in FAMILIES if f not in HELD_OUT)  #: the families the shipped models are trained on
+COVERAGE = ("constant_speed", "iterate_like")  #: families shaped like the study's inputs (abrupt starts, the iterates' spectrum)
 
 
 class Dataset(NamedTuple):
@@ -99,7 +112,9 @@ def _point_to_point(rng, n):
     return path
 
 
-def _letter_like(rng, n):
+def _letter_path(rng):
+    """A random polyline of 4-8 strokes, 4-12 mm tall, corners rounded by 0.2-1 mm, sampled
+    at 4000 points evenly spaced in arc length."""
     size = rng.uniform(0.004, 0.012)  # m, the letter's height
     corners = np.cumsum(rng.uniform(-0.5, 0.5, (rng.integers(5, 10), 2)), axis=0) * size
     fine = np.concatenate([np.linspace(a, b, 200, endpoint=False) for a, b in itertools.pairwise(corners)]
@@ -112,7 +127,29 @@ def _letter_like(rng, n):
     kernel = np.exp(-0.5 * (lag / width) ** 2)
     kernel /= kernel.sum()
     padded = np.concatenate([np.repeat(path[:1], len(lag), 0), path, np.repeat(path[-1:], len(lag), 0)])
-    path = np.stack([np.convolve(padded[:, i], kernel, mode="same") for i in range(2)], 1)[len(lag):-len(lag)]
+    return np.stack([np.convolve(padded[:, i], kernel, mode="same") for i in range(2)], 1)[len(lag):-len(lag)]
+
+
+def _constant_speed(rng, n):
+    path = _letter_path(rng)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    grid = np.linspace(0.0, arc[-1], n)
+    return np.stack([np.interp(grid, arc, path[:, i]) for i in range(2)], axis=1) - path[0]
+
+
+def _iterate_like(rng, n):
+    path = _constant_speed(rng, n)
+    t = np.arange(n) * DT
+    freqs = rng.uniform(4.0, 40.0, (2, 12))
+    phases = rng.uniform(0, 2 * np.pi, (2, 12))
+    correction = np.sum(np.sin(2 * np.pi * freqs[..., None] * t + phases[..., None]) / freqs[..., None] ** 2, axis=1).T
+    correction -= correction[:1]
+    acc = lambda x: np.max(np.abs(np.diff(x, n=2, axis=0)))
+    return path + correction * (rng.uniform(0.2, 1.0) * acc(path) / acc(correction))
+
+
+def _letter_like(rng, n):
+    path = _letter_path(rng)
     # feedrate: the path speed, capped by the corners' curvature (slow on corners, fast on straights)
     d1, d2 = np.gradient(path, axis=0), np.gradient(np.gradient(path, axis=0), axis=0)
     ds = np.linalg.norm(d1, axis=1)
@@ -126,22 +163,24 @@ def _letter_like(rng, n):
 
 
 _SHAPES = {"band_limited": _band_limited, "multisine": _multisine, "chirp": _chirp,
-           "point_to_point": _point_to_point, "letter_like": _letter_like}
+           "point_to_point": _point_to_point, "letter_like": _letter_like, "constant_speed": _constant_speed,
+           "iterate_like": _iterate_like}
 
 
 def family_references(family: str, seed: int, count: int, n: int = 314, *, a_max: float = A_MAX) -> jax.Array:
-    """``count`` references ``(count, n, 2)`` of ``family`` (one of :data:`FAMILIES`), from
-    ``seed``: shaped, started at rest (a half-cosine ramp over the first 0.1 s where the
-    family does not start at rest by itself), scaled to a largest acceleration of a random
+    """``count`` references ``(count, n, 2)`` of ``family`` (one of :data:`FAMILIES` or
+    :data:`COVERAGE`), from ``seed``: shaped, started at rest where the family is one of
+    :data:`FAMILIES` (a half-cosine ramp over the first 0.1 s where it does not start at rest
+    by itself), scaled to a largest acceleration of a random
     fraction in [0.2, 1] of ``a_max``, shrunk where needed to span at most 60 % of the
     workspace, and placed anywhere inside 95 % of it."""
-    if family not in FAMILIES:
-        raise ValueError(f"family must be one of {FAMILIES}, got {family!r}")
+    if family not in FAMILIES + COVERAGE:
+        raise ValueError(f"family must be one of {FAMILIES + COVERAGE}, got {family!r}")
     check_int(count, "count")
     n = check_int(n, "n", 8)
     if not a_max > 0:
         raise ValueError(f"a_max must be positive, got {a_max}")
-    rng = np.random.default_rng([seed, FAMILIES.index(family)])
+    rng = np.random.default_rng([seed, (FAMILIES + COVERAGE).index(family)])
     t = np.arange(n) * DT
     out = np.empty((count, n, 2))
     for i in range(count):
@@ -160,13 +199,13 @@ def family_references(family: str, seed: int, count: int, n: int = 314, *, a_max
 
 def make_dataset(seed: int, count: int, n: int = 314, *, families=None, noise_std: float = 1e-6,
                  params=None, plant=None) -> Dataset:
-    """``count`` references per family in ``families`` (default: those not :data:`HELD_OUT`),
+    """``count`` references per family in ``families`` (default: :data:`TRAINED`),
     the simulator's outputs (with ``params``; or those of ``plant``, any ``u (n, 2) -> y``)
     plus white measurement noise of ``noise_std`` metres, all from ``seed``; trajectories of
     the families one after another."""
     if plant is not None and params is not None:
         raise ValueError("make_dataset takes params (for the simulator) or plant, not both")
-    families = tuple(f for f in FAMILIES if f not in HELD_OUT) if families is None else tuple(families)
+    families = TRAINED if families is None else tuple(families)
     u = jnp.concatenate([family_references(f, seed, count, n) for f in families])
     y = jax.jit(jax.vmap(simulator(params) if plant is None else plant))(u)
     y = y + noise_std * jax.random.normal(jax.random.key(seed), y.shape)

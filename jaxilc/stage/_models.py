@@ -60,6 +60,7 @@ class TrainingSettings(NamedTuple):
     learning_rate: float = 3e-3  #: start of a cosine decay over the epochs
     batch_size: int = 8
     patience: int = 30
+    families: tuple = _data.TRAINED  #: the identification families of the training and validation sets
 
 
 DEFAULT_TRAINING = TrainingSettings()  #: the settings the shipped weights were trained with
@@ -200,22 +201,24 @@ def held_out_set(family: str, settings: TrainingSettings = DEFAULT_TRAINING, sta
 
 
 def sigma_table(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING, *,
-                stage: str = "precision") -> dict:
+                stage: str = "precision", families: tuple = _data.FAMILIES) -> dict:
     """σ, the standard deviation of each model's prediction error against ``stage``'s machine
-    (for ``"precision"``, the simulator), in micrometres, per family of references: ``{"lm":
-    {"band_limited": …, …}, "nl1": …, "nl2": …}``, each on fresh trajectories (a seed no
-    training set uses); the families of :data:`~jaxilc.stage._data.HELD_OUT` were never
-    trained on. Each model also has ``"trained"`` and ``"held_out"``: σ pooled over those
-    families. The models are ``stage``'s shipped ones, or those in ``directory``."""
-    sets = {f: held_out_set(f, settings, stage) for f in _data.FAMILIES}
+    (for ``"precision"``, the simulator), in micrometres, per family of references in
+    ``families`` (any of :data:`~jaxilc.stage._data.FAMILIES` and
+    :data:`~jaxilc.stage._data.COVERAGE`): ``{"lm": {"band_limited": …, …}, "nl1": …,
+    "nl2": …}``, each on fresh trajectories (a seed no training set uses). Each model also
+    has ``"trained"`` and ``"held_out"``: σ pooled over the families of ``settings.families``
+    and over those of :data:`~jaxilc.stage._data.HELD_OUT` (never trained on). The models are
+    ``stage``'s shipped ones, or those in ``directory``."""
+    pools = {"trained": settings.families, "held_out": _data.HELD_OUT}
+    sets = {f: held_out_set(f, settings, stage) for f in dict.fromkeys((*families, *pools["trained"], *pools["held_out"]))}
     table = {}
     for name in MODELS:
         model = jax.jit(jax.vmap(load_model(name, directory, stage=stage)))
         errors = {f: np.asarray(model(u) - y) for f, (u, y) in sets.items()}
-        row = {f: float(np.std(e)) * 1e6 for f, e in errors.items()}
-        for label, held in (("trained", False), ("held_out", True)):
-            pooled = [e for f, e in errors.items() if (f in _data.HELD_OUT) == held]
-            row[label] = float(np.std(np.concatenate(pooled))) * 1e6
+        row = {f: float(np.std(errors[f])) * 1e6 for f in families}
+        for label, pool in pools.items():
+            row[label] = float(np.std(np.concatenate([errors[f] for f in pool]))) * 1e6
         table[name] = row
     return table
 
@@ -242,19 +245,24 @@ def errors_along(u, directory: str | Path | None = None, *, stage: str = "precis
 
 
 def train_models(directory: str | Path | None = None, settings: TrainingSettings = DEFAULT_TRAINING,
-                 progress: bool = True, *, stage: str = "precision") -> dict:
-    """Fit LM and train NL1 and NL2 from the seeded data of the trained families, measured on
-    ``stage``'s machine; write their weights to ``directory`` (default: ``stage``'s shipped
-    ones). Returns per-model training information."""
+                 progress: bool = True, *, stage: str = "precision", names: tuple = MODELS) -> dict:
+    """Fit LM and train NL1 and NL2 (those of them in ``names``) from the seeded data of the
+    families in ``settings.families``, measured on ``stage``'s machine; write their weights to
+    ``directory`` (default: ``stage``'s shipped ones). Returns per-model training
+    information."""
+    for name in names:
+        _check_name(name)
     directory = _folder(directory, stage)
-    data = _data.splits(settings.seed, settings.sizes, plant=plant(stage))
+    data = _data.splits(settings.seed, settings.sizes, families=settings.families, plant=plant(stage))
     train_set, validation = data["train"], data["validation"]
-    lm = fit_lifted_linear(train_set.u, train_set.y)
-    save_lm(directory / "lm.npz", lm)
-    info = {"lm": {"lags": int(lm.H.shape[0])}}
+    info = {}
+    if "lm" in names:
+        lm = fit_lifted_linear(train_set.u, train_set.y)
+        save_lm(directory / "lm.npz", lm)
+        info["lm"] = {"lags": int(lm.H.shape[0])}
     count = train_set.u.shape[0]
     steps = settings.epochs * -(-count // settings.batch_size)
-    for name, window in WINDOWS.items():
+    for name, window in ((n, w) for n, w in WINDOWS.items() if n in names):
         if progress:
             print(f"{name.upper()}: {window}-sample window, standalone (y = u + MLP)")
         model = WindowedMLP(window, hidden=settings.hidden, output_scale=1e-3, rngs=nnx.Rngs(settings.seed))

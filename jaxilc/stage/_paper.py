@@ -91,21 +91,27 @@ def _lower(curves: dict, a: str, b: str) -> tuple[bool, str]:
 
 
 def _reach(curves: dict) -> tuple[float, dict]:
-    """5 % above the best final median, and the first iteration at which each median is
-    there (None: never)."""
+    """5 % above the best final median, and the iteration from which each median stays
+    there (None: it does not end there; a median that dips below and rises again has not
+    arrived)."""
     near = 1.05 * min(c["median"][-1] for c in curves.values())
-    return near, {name: int(np.argmax(c["median"] <= near)) if np.any(c["median"] <= near) else None
-                  for name, c in curves.items()}
+
+    def settled(median):
+        above = np.flatnonzero(np.asarray(median) > near)
+        return 0 if above.size == 0 else None if above[-1] == len(median) - 1 else int(above[-1]) + 1
+
+    return near, {name: settled(c["median"]) for name, c in curves.items()}
 
 
 def _faster(curves: dict, a: str, b: str) -> tuple[bool, str]:
-    """Whether ``a``'s median gets within 5 % of the better final value :data:`SPEED_MARGIN`
-    or more iterations before ``b``'s (or ``b``'s never does), and the evidence."""
+    """Whether ``a``'s median gets within 5 % of the better final value, to stay,
+    :data:`SPEED_MARGIN` or more iterations before ``b``'s (or ``b``'s never does), and the
+    evidence."""
     near, reach = _reach({a: curves[a], b: curves[b]})
     ok = reach[a] is not None and (reach[b] is None or reach[a] + SPEED_MARGIN <= reach[b])
-    return bool(ok), (f"iterations until the median rms is within 5 % of the better final value ({near * 1e6:.2f} "
-                      f"um): {a} {reach[a]}, {b} {reach[b]} (None: never; faster counts {SPEED_MARGIN} or more "
-                      "iterations earlier)")
+    return bool(ok), (f"iteration from which the median rms stays within 5 % of the better final value "
+                      f"({near * 1e6:.2f} um): {a} {reach[a]}, {b} {reach[b]} (None: never; faster counts "
+                      f"{SPEED_MARGIN} or more iterations earlier)")
 
 
 def findings(curves_xi: dict, finals_by_init: dict, spread_by_init: dict, grid: dict) -> list:
@@ -163,19 +169,19 @@ HYPOTHESIS = ("a system with more pronounced nonlinearities would experience fas
               "relying on the nonlinear model")  #: the paper's words (its conclusion)
 
 
-def hypothesis(curves_xi: dict) -> dict:
-    """The paper's hypothesis (:data:`HYPOTHESIS`) judged on one stage, with the rules and
-    margins of the LM-over-NL1 findings turned round: it holds when NL1's derivatives
-    converge faster than LM's (its median within 5 % of the better final value
-    :data:`SPEED_MARGIN` or more iterations earlier) or to a lower error (by
-    :data:`LEVEL_MARGIN`, the 5-95 % bands apart). ``curves_xi``: LM/NL1 bands from the
-    constant-velocity start. Returns ``{"hypothesis", "holds", "faster", "lower", "reach",
-    "evidence"}`` (``reach``: the iteration at which each median gets within 5 % of the better
-    final value, None for never)."""
-    faster, faster_evidence = _faster(curves_xi, "NL1", "LM")
-    lower, lower_evidence = _lower(curves_xi, "NL1", "LM")
-    return {"hypothesis": HYPOTHESIS, "holds": faster or lower, "faster": faster, "lower": lower,
-            "reach": _reach({n: curves_xi[n] for n in ("LM", "NL1")})[1],
+def hypothesis(curves: dict) -> dict:
+    """The paper's hypothesis (:data:`HYPOTHESIS`) judged on one pair of studies, with the
+    rules and margins of the LM-over-NL1 findings turned round: it holds when NL1's
+    derivatives converge faster than LM's (its median within 5 % of the better final value,
+    to stay, :data:`SPEED_MARGIN` or more iterations earlier) or to a lower error (by
+    :data:`LEVEL_MARGIN`, the 5-95 % bands apart). ``curves``: the LM and NL1 bands from one
+    start. Returns ``{"holds", "faster", "lower", "reach", "evidence"}`` (``reach``: the
+    iteration from which each median stays within 5 % of the better final value, None for
+    never)."""
+    faster, faster_evidence = _faster(curves, "NL1", "LM")
+    lower, lower_evidence = _lower(curves, "NL1", "LM")
+    return {"holds": faster or lower, "faster": faster, "lower": lower,
+            "reach": _reach({n: curves[n] for n in ("LM", "NL1")})[1],
             "evidence": f"NL1 faster: {faster} ({faster_evidence}); NL1 lower: {lower} ({lower_evidence})"}
 
 

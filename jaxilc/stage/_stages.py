@@ -22,7 +22,7 @@ import numpy as np
 from jaxilc._checks import check_int
 from jaxilc.stage._simulator import DT, checked_plant, simulator
 
-STAGES = ("precision", "hammerstein")
+STAGES = ("precision", "hammerstein")  #: the case study's stages: the physics simulator, and the Hammerstein stage
 WEIGHTS_ROOT = Path(__file__).parent / "weights"
 
 
