@@ -7,9 +7,10 @@ Run: ``python benchmarks/nl2_coverage.py [--families F ...] [--stage precision] 
 1. Trains LM and NL2 on ``--families`` (default: the shipped models' four plus
    :data:`jaxilc.stage._data.COVERAGE`, the constant-speed letters and the iterate-like
    ones) with the shipped settings otherwise, into ``--out`` (default a temporary folder;
-   a folder that already holds ``nl2.npz`` is used as it is). Nothing shipped changes.
-2. Collects the study's inputs: the three initial inputs and every iterate of the LM and NL1
-   studies from each (the shipped models, the shipped NL2 as the machine, the full run's
+   a folder that already holds ``nl2.npz`` is used as it is; the shipped NL1 is copied
+   beside them). Nothing shipped changes.
+2. Collects the study's inputs: the three initial inputs and every later iterate of the LM
+   and NL1 studies from each (the shipped models, the shipped NL2 as the machine, the full run's
    settings with ``--realizations`` realizations).
 3. Prints, per set of inputs, the largest output acceleration ``max |∂²y| / dt²`` of the
    stage's machine, of the shipped NL2 and of the candidate, and σ per family of both NL2s
@@ -19,6 +20,7 @@ Run: ``python benchmarks/nl2_coverage.py [--families F ...] [--stage precision] 
 from __future__ import annotations
 
 import argparse
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -45,13 +47,15 @@ def main() -> None:
     if not (out / "nl2.npz").exists():
         _models.train_models(out, settings, progress=False, stage=args.stage, names=("lm", "nl2"))
         print(f"trained LM and NL2 on {', '.join(args.families)} in {time.perf_counter() - t0:.0f} s; weights in {out}")
+    if not (out / "nl1.npz").exists():  # the folder's NL1 is the shipped one (sigma_table reads all three)
+        shutil.copy(stage.weights_dir(args.stage) / "nl1.npz", out / "nl1.npz")
 
     study = stage.FULL._replace(stage=args.stage, realizations=args.realizations)
     inputs = {}
     for start in stage.INITIAL_INPUTS:
         inputs[f"{start} start"] = np.asarray(stage.initial_input(start, stage=args.stage))[None]
         for name in ("LM", "NL1"):
-            u = np.asarray(stage.study(study, name, start).result.u[0])  # (R, K + 1, N, 2)
+            u = np.asarray(stage.study(study, name, start).result.u[0, :, 1:])  # (R, K, N, 2), the start left out
             inputs[f"{name} iterates from {start}"] = u.reshape(-1, *u.shape[-2:])
     machines = {"machine": stage.plant(args.stage), "NL2 shipped": stage.load_model("nl2", stage=args.stage),
                 "NL2 candidate": _models.load_model("nl2", out)}

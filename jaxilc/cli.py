@@ -27,7 +27,7 @@ def _add_reproduce(sub) -> None:
                    "(for the precision stage, the physics simulator)")
     p.add_argument("--stage", choices=STAGES, default=FULL.stage,
                    help=f"the stage whose models (and machine) the study uses (default {FULL.stage}; 'hammerstein': "
-                   "the stage on which NL1 is ten times better than LM, for the paper's hypothesis)")
+                   "the stage on which NL1 is 7.5 times better than LM, for the paper's hypothesis)")
     p.add_argument("--noise-std", type=float, default=FULL.noise_std,
                    help=f"measurement noise std per sample and axis, metres (default {FULL.noise_std:g})")
     p.add_argument("--eta0", type=float, default=FULL.eta0,
@@ -197,11 +197,12 @@ def main(argv: list[str] | None = None) -> None:
     demo.add_argument("--noise-std", type=float, default=1e-6, help="measurement noise std in metres (default 1e-6)")
     demo.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     import jaxilc.stage.train as train_module
+    from jaxilc.stage import STAGES
 
     train = sub.add_parser("train", help="regenerate the case study's LM/NL1/NL2 weights from scratch (minutes)")
     train_module.add_arguments(train)
     sigma = sub.add_parser("sigma", help="print the prediction-error table of a stage's LM, NL1, NL2 against its machine")
-    sigma.add_argument("--stage", choices=train_module.STAGES, default="precision", help="the stage (default precision)")
+    sigma.add_argument("--stage", choices=STAGES, default="precision", help="the stage (default precision)")
     _add_reproduce(sub)
     _add_tune(sub)
     _add_loop(sub)

@@ -10,6 +10,10 @@ Examples:
     >>> u0 = stage.initial_input("constant_velocity")
 """
 
+from jaxilc.stage._data import COVERAGE as COVERAGE
+from jaxilc.stage._data import FAMILIES as FAMILIES
+from jaxilc.stage._data import HELD_OUT as HELD_OUT
+from jaxilc.stage._data import TRAINED as TRAINED
 from jaxilc.stage._inputs import INITIAL_INPUTS as INITIAL_INPUTS
 from jaxilc.stage._inputs import initial_input as initial_input
 from jaxilc.stage._models import MODELS as MODELS

@@ -47,7 +47,7 @@ from jaxilc.stage._simulator import DT, simulator
 
 WORKSPACE_HALF = 0.01  # m, the stage's usable half-width on each axis
 A_MAX = 3.0  #: the identification data's acceleration limit, m/s² (the paper's σ range)
-FAMILIES = ("band_limited", "multisine", "chirp", "point_to_point", "letter_like")
+FAMILIES = ("band_limited", "multisine", "chirp", "point_to_point", "letter_like")  #: the identification families (σ is reported on each)
 HELD_OUT = ("letter_like",)  #: families never used in training or validation
 TRAINED = tuple(f for f in FAMILIES if f not in HELD_OUT)  #: the families the shipped models are trained on
 COVERAGE = ("constant_speed", "iterate_like")  #: families shaped like the study's inputs (abrupt starts, the iterates' spectrum)
