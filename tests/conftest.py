@@ -1,5 +1,6 @@
 """Shared fixtures: strict JAX settings, a small linear plant and a small nonlinear one."""
 
+import gc
 import os
 
 # The suite compiles hundreds of small programs and runs each a few times, so compiling is
@@ -27,6 +28,17 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 DT = 0.01
 N = 24
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test file. JAX keeps every program a ``jit``
+    has compiled, and XLA loads each into memory mappings of its own: a worker that runs half
+    the suite passes Linux's limit of 65,530 mappings per process (``vm.max_map_count``), and
+    its next compile dies with a segmentation fault."""
+    yield
+    jax.clear_caches()
+    gc.collect()
 
 
 def same_bits(a, b):
