@@ -32,6 +32,7 @@ from jaxilc._policy import (
     Plant,
     Policy,
     StepInfo,
+    check_input,
     check_jacobian,
     check_model,
     check_problem,
@@ -39,6 +40,7 @@ from jaxilc._policy import (
     jacobian_at,
 )
 from jaxilc._problem import TrackingProblem
+from jaxilc._solver import Path
 from jaxilc._status import Status
 
 
@@ -77,8 +79,7 @@ class _Law(Policy):
         du = self.next_input(state.u, self.problem.target - y) - state.u
         new = LawState(state.u + du, y, state.k + 1)
         info = StepInfo(du, jnp.zeros_like(y), jnp.sqrt(jnp.sum(du**2)), jnp.ones(()), jnp.int32(Status.SOLVED),
-                        jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32),
-                        self.problem.limit_excess(new.u))
+                        jnp.zeros((), jnp.int32), jnp.int32(Path.NONE), self.problem.limit_excess(new.u))
         return new, info
 
     def _weighted_error(self, e: jax.Array) -> jax.Array:
@@ -324,7 +325,8 @@ def lifted_gain(problem: TrackingProblem, model: Plant, u, *, jacobian="fwd") ->
 
     ``jacobian``: as the laws take it (``"fwd"``, ``"rev"``, a function ``u -> F`` or an
     array). Forms ``F`` and the ``(N·m_u)²`` matrix :math:`F^\top Q F`."""
-    u = GradientILC(problem, model, gain=1.0).check_input(u, "u")  # checks problem, model and u
+    problem, model = check_problem(problem), check_model(model)
+    u = check_input(problem, u, "u", model)
     F = jacobian_at(model, check_jacobian(jacobian, problem), u)
     Qa = problem.Qa
     QF = (Qa @ F.reshape(problem.n_samples, Qa.shape[0], -1)).reshape(F.shape)
@@ -405,7 +407,7 @@ class ModelFreeILC(Policy):
         safe = jnp.where(scale > 0, scale, 1.0)
         return self.probe * v[::-1] / safe, safe
 
-    def learn(self, state: ModelFreeState, y: jax.Array, active):
+    def learn(self, state: ModelFreeState, y: jax.Array, active) -> tuple[ModelFreeState, StepInfo]:
         """The probe's measurement makes a gradient step; the trial's measurement sets the
         next probe (pure)."""
         gradient = (y - state.p)[::-1] * state.scale / self.probe  # J (y' - y_k) max|v| / a
@@ -426,7 +428,7 @@ class ModelFreeILC(Policy):
         # a trial's measurement is no step: report the last gradient step (tol freezes on it)
         step_norm = jnp.where(stepped, norm, state.last_norm)
         info = StepInfo(du, jnp.zeros_like(y), step_norm, jnp.ones(()), status, jnp.zeros((), jnp.int32),
-                        jnp.zeros((), jnp.int32), self.problem.limit_excess(self.input(new)))
+                        jnp.int32(Path.NONE), self.problem.limit_excess(self.input(new)))
         return new, info
 
 

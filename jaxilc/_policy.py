@@ -33,7 +33,14 @@ import jax
 import jax.numpy as jnp
 
 from jaxilc import _linalg, _trees
-from jaxilc._checks import as_array, as_trajectory, check_nonnegative, check_shape, is_concrete
+from jaxilc._checks import (
+    as_array,
+    as_trajectory,
+    check_float64,
+    check_nonnegative,
+    check_shape,
+    is_concrete,
+)
 from jaxilc._problem import TrackingProblem
 from jaxilc._qp import (
     QP,
@@ -82,7 +89,7 @@ class StepInfo(NamedTuple):
     """What one step did: the QP step, its norm ``||Δz*||``, ``η``, status, solver
     iterations (active-set changes plus interior-point iterations; 0 when the hot start is
     already optimal, e.g. no limit active), the :class:`~jaxilc.Path` that solved the QP
-    (``Path.ACTIVE_SET`` for the laws that solve none) and the next input's
+    (``Path.NONE`` for the laws that solve none) and the next input's
     :meth:`~jaxilc.TrackingProblem.limit_excess` (0 when it meets every v/a/j limit)."""
 
     du: jax.Array
@@ -149,6 +156,26 @@ def check_tol(tol) -> jax.Array:
     return tol
 
 
+def check_input(problem: TrackingProblem, u, name: str = "u0", model: Plant | None = None,
+                square_law: str | None = None) -> jax.Array:
+    """``u`` as float64 after checking its shape against ``problem`` (samples, input axes),
+    against ``model``'s output where one is given, and, for a ``square_law`` (its name, for
+    the error), against the outputs."""
+    u = as_trajectory(u, name)
+    N = problem.n_samples
+    if u.shape[0] != N:
+        hint = f": is it transposed? pass {name}.T" if u.shape[1] == N else ""
+        raise ValueError(f"{name} has {u.shape[0]} samples (rows) but the target has {N}{hint}")
+    m_u = problem.n_inputs
+    if m_u is not None and u.shape[1] != m_u:
+        raise ValueError(f"{name} has {u.shape[1]} axes but Ra/limits are given for {m_u}")
+    if square_law is not None:
+        check_shape(u.shape, problem.target.shape, name, f"{square_law} (as many inputs as outputs)")
+    if model is not None:
+        check_shape(jax.eval_shape(model, u).shape, problem.target.shape, "model output", "the target")
+    return u
+
+
 class Policy(eqx.Module):
     r"""What every ILC policy offers :func:`jaxilc.run` and :func:`jaxilc.study`.
 
@@ -182,8 +209,8 @@ class Policy(eqx.Module):
     square_law: ClassVar[str | None] = None
 
     @abc.abstractmethod
-    def init(self, u0, y0):
-        """State before the first step."""
+    def init(self, u0: jax.Array, y0: jax.Array) -> object:
+        """State before the first step, from the first input ``u0`` and its measurement ``y0``."""
 
     @abc.abstractmethod
     def learn(self, state, y: jax.Array, active) -> tuple[object, StepInfo]:
@@ -212,21 +239,8 @@ class Policy(eqx.Module):
     def check_input(self, u, name: str = "u0") -> jax.Array:
         """``u`` as float64 after checking its shape against the problem, against the
         policy's ``model`` where it has one, and against the outputs for a
-        :attr:`square_law`."""
-        u = as_trajectory(u, name)
-        N = self.problem.n_samples
-        if u.shape[0] != N:
-            hint = f": is it transposed? pass {name}.T" if u.shape[1] == N else ""
-            raise ValueError(f"{name} has {u.shape[0]} samples (rows) but the target has {N}{hint}")
-        m_u = self.problem.n_inputs
-        if m_u is not None and u.shape[1] != m_u:
-            raise ValueError(f"{name} has {u.shape[1]} axes but Ra/limits are given for {m_u}")
-        if self.square_law is not None:
-            check_shape(u.shape, self.problem.target.shape, name, f"{self.square_law} (as many inputs as outputs)")
-        model = getattr(self, "model", None)
-        if model is not None:
-            check_shape(jax.eval_shape(model, u).shape, self.problem.target.shape, "model output", "the target")
-        return u
+        :attr:`square_law` (:func:`check_input`)."""
+        return check_input(self.problem, u, name, getattr(self, "model", None), self.square_law)
 
     def check_start(self, u0, y0) -> tuple[jax.Array, jax.Array]:
         """``(u0, y0)`` for :meth:`init`, checked against the problem."""
@@ -244,6 +258,7 @@ class Policy(eqx.Module):
         if state is None or not hasattr(state, "u"):
             raise ValueError(f"state must be the policy's state, got {type(state).__name__}: start with "
                              "state = policy.init(u0, y0)")
+        check_float64()
         y = jnp.asarray(y, jnp.float64)
         check_shape(y.shape, self.problem.target.shape, "y", "the target")
         return y
@@ -359,13 +374,7 @@ class SQPILC(Policy):
             )
         if solver is None:
             solver = QPSolver("auto" if formulation == "condensed" else "proxsuite")
-        solver = as_solver(solver)
-        if solver.in_xla and formulation == "full":
-            raise ValueError(
-                f"solver {solver.backend!r} needs a positive definite Hessian, and the full "
-                "form's diag(R, Q) is singular: use formulation='condensed' or a host backend "
-                "such as 'proxsuite'"
-            )
+        solver = _check_solver(as_solver(solver), formulation)
         self.problem = problem
         self.model = model
         self.step_size = as_schedule(power_decay(1.0, 0.5) if step_size is None else step_size)
@@ -525,10 +534,8 @@ class SQPILC(Policy):
         return step, status, iters
 
     def _solve_subproblem(self, state, y, solver=None, active=None):
-        solver = self.solver if solver is None else as_solver(solver)
+        solver = self.solver if solver is None else _check_solver(as_solver(solver), self.formulation)
         own = solver == self.solver  # the state's solver part is the policy's own backend's
-        if solver.in_xla and self.formulation == "full":
-            raise ValueError(f"solver {solver.backend!r} cannot solve the full form (singular P)")
         u, p = state.u, state.p
         qp, F = self.build_subproblem(state, y)
         bands = None if solver.scaling else self._bands(u.shape[1])  # they describe the unscaled QP
@@ -561,6 +568,16 @@ class SQPILC(Policy):
         )
         norm = jnp.sqrt(jnp.sum(du**2) + jnp.sum(dp**2))
         return state, StepInfo(du, dp, norm, eta, status, iters, path, self.problem.limit_excess(state.u))
+
+
+def _check_solver(solver: QPSolver, formulation: str) -> QPSolver:
+    if solver.in_xla and formulation == "full":
+        raise ValueError(
+            f"solver {solver.backend!r} needs a positive definite Hessian, and the full "
+            "form's diag(R, Q) is singular: use formulation='condensed' or a host backend "
+            "such as 'proxsuite'"
+        )
+    return solver
 
 
 def project_onto_limits(problem: TrackingProblem, u: jax.Array) -> jax.Array:

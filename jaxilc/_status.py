@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import enum
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxilc._solver._status import QPStatus
@@ -13,8 +15,9 @@ from jaxilc._solver._status import QPStatus
 class Status(enum.IntEnum):
     """Per-iteration status codes reported by a policy's step and by :func:`jaxilc.run`;
     ``Status(code).message`` says what happened and what it means for the step. The first
-    five are the :class:`~jaxilc.qp.QPStatus` codes of the step's QP (a policy that solves no QP
-    reports ``SOLVED`` for a step taken); the others are the loop's."""
+    five are the :class:`~jaxilc.qp.QPStatus` codes of the step's QP (a law that solves no QP
+    reports ``SOLVED`` for a step taken, and :attr:`~jaxilc.Path.NONE` as its path); the
+    others are the loop's."""
 
     SOLVED = QPStatus.SOLVED  #: QP solved, step taken
     MAX_ITER = QPStatus.MAX_ITER  #: QP solver hit its iteration limit; step rejected
@@ -27,16 +30,21 @@ class Status(enum.IntEnum):
 
     @property
     def message(self) -> str:
+        if self == Status.SOLVED:
+            return f"{QPStatus.SOLVED.message} (or a law that solves none took its step); the step was taken"
         if self.name in QPStatus.__members__:
-            what = "the step was taken" if self == Status.SOLVED else "step rejected, the input is repeated"
-            return f"{QPStatus[self.name].message}; {what}"
+            return f"{QPStatus[self.name].message}; step rejected, the input is repeated"
         return _MESSAGES[self]
 
     @staticmethod
     def rejected(codes) -> np.ndarray:
         """Which of ``codes`` (e.g. ``result.status``, any shape) are rejected steps: every
-        code but ``SOLVED`` and ``CONVERGED`` (the input stayed where it was)."""
-        return ~np.isin(np.asarray(codes), (Status.SOLVED, Status.CONVERGED))
+        code but ``SOLVED`` and ``CONVERGED`` (the input stayed where it was). A numpy array
+        of booleans; inside ``jit`` (traced codes) a JAX array."""
+        taken = (Status.SOLVED, Status.CONVERGED)
+        if isinstance(codes, jax.core.Tracer):
+            return ~jnp.isin(codes, jnp.asarray(taken, jnp.int32))
+        return ~np.isin(np.asarray(codes), taken)
 
 
 _MESSAGES = {

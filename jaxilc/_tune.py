@@ -237,7 +237,7 @@ def _per_realization(flat, x0, kinds, treedef, rest, plant, u0, iterations, keys
         res = run_loop(policy, plant, u0, iterations, key, noise_std, noisy)
         m = res.rms[-1] if measure == "final" else jnp.mean(res.rms[1:])
         m = m + penalty * jnp.sum(jax.vmap(lambda u: violation(policy.problem, u))(res.u))
-        failed = jnp.any((res.status != Status.SOLVED) & (res.status != Status.CONVERGED))
+        failed = jnp.any(Status.rejected(res.status))
         return m, failed
 
     if grad:

@@ -186,6 +186,7 @@ def test_every_status_has_a_message():
     assert jaxilc.Status.SOLVER_ERROR.message.endswith("step rejected, the input is repeated")
     codes = np.array([[0, 6, 4], [5, 0, 1]])
     np.testing.assert_array_equal(jaxilc.Status.rejected(codes), [[False, False, True], [True, False, True]])
+    np.testing.assert_array_equal(jax.jit(jaxilc.Status.rejected)(codes), jaxilc.Status.rejected(codes))
 
 
 def test_bands_are_the_difference_rows(linear_system):

@@ -68,6 +68,8 @@ def test_step_by_step_equals_run(policy):
         assert int(info.status) == int(res.status[k])
         np.testing.assert_allclose(policy.input(state), res.u[k + 1], rtol=1e-10, atol=1e-15)
     assert not np.any(jaxilc.Status.rejected(res.status))
+    # a law solves no QP and says so; SQP-ILC names the path that solved each QP
+    assert np.all(res.qp_path == jaxilc.Path.NONE) != isinstance(policy, jaxilc.SQPILC)
     assert res.rms[-1] < res.rms[0]
 
 

@@ -63,7 +63,7 @@ def _band_atoms(bands, n: int):
 def crash_start(qp: QP, kept, bands, iterations: int = ITERATIONS) -> tuple[jax.Array, jax.Array]:
     """Multipliers ``(n_eq + m + n,)`` over ``[A; C; I]`` (positive at an upper bound),
     nonzero on the banded and box rows that the interior-point iterations found active, and
-    the number of iterations taken. ``kept``: the QP's :class:`~._active_set.Setup` (row
+    the number of iterations taken. ``kept``: the QP's :class:`~._rows.Setup` (row
     norms, proximal weight)."""
     n_eq, m, n = qp.A.shape[0], qp.C.shape[0], qp.q.shape[0]
     m_b = 0 if bands is None else bands.n_rows(n)

@@ -13,6 +13,7 @@ class Path(enum.IntEnum):
     ACTIVE_SET = 0  #: the active-set method, hot-started from the previous QP
     INTERIOR_POINT = 1  #: an interior-point crash start, then the active-set method from it
     HOST = 2  #: a host backend (ProxSuite or qpsolvers) through a callback
+    NONE = 3  #: no QP: a law's own step (gradient, norm-optimal, heuristic, model-free)
 
 
 class QPStatus(enum.IntEnum):
