@@ -9,8 +9,10 @@ Each round starts one process per tree (old first, then new, so that neither alw
 first on a warm machine) with that tree first on ``sys.path``. The process builds the case
 study's letter (NL2 as the machine, 1 µm noise, constant-velocity start, c = 0.5), walks
 ``--iterations`` steps of each workload, and times ``policy.step`` again on each of those
-(state, measurement) pairs, compiled, the median of ``--repeats``. Printed: per workload the
-median over iterations and rounds for each tree, and new / old.
+(state, measurement) pairs, compiled, the median of ``--repeats``; and it times a vmapped
+batch of 16 LM runs of 10 iterations (``jax.vmap`` of ``jaxilc.run`` over the noise keys,
+compiled, the median of ``--repeats``) at η0 = 1 and 0.3. Printed: per workload the median
+over iterations and rounds for each tree, and new / old.
 """
 
 from __future__ import annotations
@@ -58,6 +60,18 @@ def worker(iterations: int, repeats: int) -> dict:
                 runs.append(time.perf_counter() - t0)
             times.append(statistics.median(runs))
         out[f"{name}, η0 = {eta0:g}"] = times
+    keys = jax.random.split(jax.random.key(0), 16)
+    for eta0 in (1.0, 0.3):
+        policy = jaxilc.SQPILC(problem, stage.load_model("lm"), step_size=jaxilc.power_decay(eta0, 0.5),
+                               jacobian=stage.load_jacobian("lm"), constant_jacobian=True, feasible_start=False)
+        batch = jax.jit(jax.vmap(lambda k, p=policy: jaxilc.run(p, nl2, u0, 10, key=k, noise_std=1e-6).status))
+        jax.block_until_ready(batch(keys))
+        runs = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(batch(keys))
+            runs.append(time.perf_counter() - t0)
+        out[f"batch of 16 LM runs × 10 iterations, η0 = {eta0:g}"] = [statistics.median(runs)]
     return out
 
 
@@ -89,8 +103,8 @@ def main() -> None:
                 times[tree].setdefault(label, []).extend(t)
             print(f"round {r + 1} done: {tree}", file=sys.stderr)
     old, new = trees
-    print(f"Medians over {args.iterations} iterations × {args.rounds} rounds, ms per step (letter, NL2 machine, "
-          "constant-velocity start, c = 0.5):\n")
+    print(f"Medians over {args.iterations} iterations × {args.rounds} rounds, ms per step (a batch: per batch) "
+          "(letter, NL2 machine, constant-velocity start, c = 0.5):\n")
     print("| workload | old | new | new / old |\n|---|---:|---:|---:|")
     for label in times[old]:
         a, b = (1e3 * statistics.median(times[t][label]) for t in (old, new))

@@ -372,3 +372,16 @@ def main():
 
 if __name__ == "__main__":
     main()
+
+
+def long_trial(n):
+    """The long-trial task: ``(problem, machine, {name: (model, constant_jacobian)})`` for a
+    rounded square of ``n`` samples traced at one speed whose acceleration and jerk limits
+    bind, the demo's servo as the machine, its friction model (a changing Jacobian) or its
+    frictionless linearisation (a constant one)."""
+    problem = jaxilc.TrackingProblem(rounded_square(n), stage.DT, Qa=1e6, Ra=1e-4, v_max=2.0, a_max=5.0,
+                                     j_max=3000.0, workspace=(-0.01, 0.01))
+    models = {"changing Jacobian": (servo_plant(stage.DT, friction=0.3, coupling=0.01), False),
+              "constant Jacobian": (servo_plant(stage.DT, friction=0.0, coupling=0.01), True)}
+    return problem, servo_plant(stage.DT), models
+

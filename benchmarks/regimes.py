@@ -40,14 +40,13 @@ from bench_qp import (
     along_a_run,
     casadi_osqp,
     clarabel,
+    long_trial,
     median_time,
     proxsuite_dense,
-    rounded_square,
 )
 
 import jaxilc
 from jaxilc import stage
-from jaxilc.demo import servo_plant
 
 NOISE = stage.FULL.noise_std
 TARGETS = {"lm_full": 0.060, "lm_small": 0.005, "nl1": 0.025}  # the targets, s (on its machine)
@@ -171,17 +170,13 @@ def batches(args, lines):
 
 
 def long_trials(args, lines):
-    plant = servo_plant(stage.DT)
-    models = {"changing Jacobian": (servo_plant(stage.DT, friction=0.3, coupling=0.01), False),
-              "constant Jacobian": (servo_plant(stage.DT, friction=0.0, coupling=0.01), True)}
     sizes = args.sizes or ((314, 628, 2000) + (() if args.quick else (5000,)))
     lines += ["", "| long trials (square, servo, η0 = 1) | N | s per iteration | path | rejected |",
               "|---|---:|---:|---|---:|"]
     seconds = {}
     for N in sizes:
-        target = rounded_square(N)
-        sq = jaxilc.TrackingProblem(target, stage.DT, Qa=1e6, Ra=1e-4, v_max=2.0, a_max=5.0, j_max=3000.0,
-                                    workspace=(-0.01, 0.01))
+        sq, plant, models = long_trial(N)
+        target = sq.target
         for name, (model, constant) in models.items():
             policy = jaxilc.SQPILC(sq, model, step_size=jaxilc.power_decay(1.0, 0.5), constant_jacobian=constant)
             count = 2 if N >= 2000 else 4
