@@ -30,6 +30,8 @@ WORKLOADS = (("LM", 1.0), ("LM", 0.3), ("NL1", 1.0), ("NL1", 0.3))
 
 
 def worker(iterations: int, repeats: int) -> dict:
+    # only the public API here, and no bench_qp (which imports jaxilc's internals): the
+    # worker must run on an older tree too
     import jax
 
     import jaxilc

@@ -2,9 +2,9 @@
 every program, and the longest compiles by name. Used by ``compile_time.py`` for a command,
 and as a pytest plugin for the test suite:
 
-``PYTHONPATH=benchmarks python -m pytest -p compile_events`` prints, after the run, each
-process's wall time and compile totals (with pytest-xdist: every worker's, written to a
-temporary folder and read back by the controller).
+``python -m pytest -p benchmarks.compile_events`` (from the repository root) prints, after
+the run, each process's wall time and compile totals (with pytest-xdist: every worker's,
+written to a temporary folder and read back by the controller).
 """
 
 from __future__ import annotations
