@@ -307,7 +307,7 @@ def main():
     prob = stage.problem()
     nl2, lm, nl1 = stage.load_model("nl2"), stage.load_model("lm"), stage.load_model("nl1")
     models = {"LM": (lm, {"jacobian": stage.load_jacobian("lm"), "constant_jacobian": True}),
-              "NL1": (nl1, {"jacobian": stage.load_jacobian("nl1")})}
+              "NL1": (nl1, {"jacobian": stage.load_jacobian("nl1"), "window": stage.WINDOWS["nl1"]})}
     summary = {}
     print("\n1. the letter (N = 314), NL2 as the machine")
     for start in ("constant_velocity", "time_optimal"):

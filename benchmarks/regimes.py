@@ -96,7 +96,8 @@ def letter(args, lines, verdicts):
     # the case study's protocol: each start applied as it is (the constant-velocity one
     # breaks the limits at the corners), as `jaxilc reproduce` does
     models = {"LM": (lm, {"jacobian": stage.load_jacobian("lm"), "constant_jacobian": True, "feasible_start": False}),
-              "NL1": (nl1, {"jacobian": stage.load_jacobian("nl1"), "feasible_start": False})}
+              "NL1": (nl1, {"jacobian": stage.load_jacobian("nl1"), "feasible_start": False,
+                             "window": stage.WINDOWS["nl1"]})}
     lines += [("| workload | jaxilc median (min–max) ms | path | rejected | DAQP kept | ProxSuite dense | "
                "CasADi+OSQP (3 QPs) | jaxilc / DAQP | max err jaxilc | max err DAQP |"),
               "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]

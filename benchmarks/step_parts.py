@@ -96,7 +96,8 @@ def main():
     prob = stage.problem()
     nl2 = stage.load_model("nl2")
     models = {"LM": (stage.load_model("lm"), {"jacobian": stage.load_jacobian("lm"), "constant_jacobian": True}),
-              "NL1": (stage.load_model("nl1"), {"jacobian": stage.load_jacobian("nl1")})}
+              "NL1": (stage.load_model("nl1"), {"jacobian": stage.load_jacobian("nl1"),
+                                                 "window": stage.WINDOWS["nl1"]})}
     u0 = stage.initial_input("constant_velocity")
     print("| workload (letter, constant velocity) | " + header)
     print("|---|---:|---:|---:|---:|---:|---:|---:|")

@@ -91,8 +91,11 @@ def where_needed(f, *, one_by_one: bool = False):
 
 @one_at_a_time
 def cholesky(A: jax.Array) -> jax.Array:
-    """Lower Cholesky factor :math:`L L^\\top = A` (NaN where ``A`` is not ≻ 0)."""
-    return jnp.linalg.cholesky(A)
+    """Lower Cholesky factor :math:`L L^\\top = A` (NaN where ``A`` is not ≻ 0) of a
+    symmetric ``A``, read from its upper triangle: LAPACK reads a column-major matrix, so
+    the row-major ``A`` passes as :math:`A^\\top` with no copy (``jnp.linalg.cholesky``
+    would first symmetrise ``A``, a transposed pass over it)."""
+    return jax.lax.linalg.cholesky(A.T, symmetrize_input=False)
 
 
 # The triangular solves run on L^T, upper: LAPACK reads a column-major matrix, so a

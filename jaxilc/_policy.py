@@ -32,11 +32,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from jaxilc import _linalg, _trees
+from jaxilc import _linalg, _trees, _window
 from jaxilc._checks import (
     as_array,
     as_trajectory,
     check_float64,
+    check_int,
     check_nonnegative,
     check_shape,
     is_concrete,
@@ -102,8 +103,13 @@ class StepInfo(NamedTuple):
     limit_excess: jax.Array
 
 
-def model_jacobian(model: Plant, u: jax.Array, mode: str = "fwd") -> jax.Array:
-    """:math:`F = \\partial\\, \\mathrm{vec}\\, f(u) / \\partial\\, \\mathrm{vec}\\, u`, shape ``(N·m, N·m_u)``."""
+def model_jacobian(model: Plant, u: jax.Array, mode: str = "fwd", window: int | None = None) -> jax.Array:
+    """:math:`F = \\partial\\, \\mathrm{vec}\\, f(u) / \\partial\\, \\mathrm{vec}\\, u`, shape ``(N·m, N·m_u)``.
+    With ``window`` (the model's output at sample ``t`` depends on its inputs at samples
+    ``t - window + 1 … t`` only) from ``window·m_u`` compressed JVPs (``"fwd"``) or
+    ``window·m`` VJPs (``"rev"``) instead of ``N·m_u`` or ``N·m`` (see :mod:`jaxilc._window`)."""
+    if window is not None:
+        return _window.jacobian(model, u, mode, check_int(window, "window"))
     jac = {"fwd": jax.jacfwd, "rev": jax.jacrev}[mode](model)(u)
     n_out = jac.size // u.size
     return jac.reshape(n_out, u.size)
@@ -123,11 +129,11 @@ def check_jacobian(jacobian, problem: TrackingProblem):
     return jacobian
 
 
-def jacobian_at(model: Plant, jacobian, u: jax.Array) -> jax.Array:
+def jacobian_at(model: Plant, jacobian, u: jax.Array, window: int | None = None) -> jax.Array:
     """:math:`F(u)` from a :func:`check_jacobian` value: a mode of :func:`model_jacobian`, a
     function of ``u`` or a constant array."""
     if isinstance(jacobian, str):
-        return model_jacobian(model, u, jacobian)
+        return model_jacobian(model, u, jacobian, window)
     return jacobian(u) if callable(jacobian) else jacobian
 
 
@@ -307,6 +313,16 @@ class SQPILC(Policy):
             with :math:`\eta_0 < 1` outside them (approaching them geometrically). False:
             ``u0`` is applied as given. ``StepInfo.limit_excess`` and
             ``ILCResult.limit_excess`` say how far any applied input is over a limit.
+        window: the model's output at sample ``t`` depends on its inputs at samples
+            ``t - window + 1 … t`` only (a causal model with a finite memory: a
+            :class:`jaxilc.models.WindowedMLP` with that window, an FIR model). Its Jacobian
+            is then banded, and the policy uses it: ``"fwd"``/``"rev"`` take ``window·m_u``
+            JVPs (``window·m`` VJPs) instead of ``N·m_u`` (``N·m``), and the condensed
+            Hessian's :math:`F^\top Q F` is formed by blocks in :math:`O(N\,\mathrm{window}^2)`
+            instead of :math:`O(N^3)` where that is cheaper (:mod:`jaxilc._window`). The
+            same QP, to round-off. :meth:`init` checks it where ``u0`` is concrete (the
+            Jacobian at ``u0`` is zero outside the window, and one random JVP of the model
+            agrees with it) and raises otherwise. Condensed form only.
         uncertainty: an :class:`~jaxilc.Uncertainty`: robust output constraints. The
             workspace then holds for the next *measured* output of every machine in that
             set, on the applied step :math:`\eta_k\Delta u` (a block of rows for each
@@ -339,6 +355,7 @@ class SQPILC(Policy):
     solver: QPSolver = eqx.field(static=True)
     constant_jacobian: bool = eqx.field(static=True)
     feasible_start: bool = eqx.field(static=True)
+    window: int | None = eqx.field(static=True)
     uncertainty: Uncertainty | None = None
 
     def __init__(
@@ -354,6 +371,7 @@ class SQPILC(Policy):
         jacobian="fwd",
         constant_jacobian: bool = False,
         feasible_start: bool = True,
+        window: int | None = None,
         uncertainty: Uncertainty | None = None,
     ):
         check_problem(problem)
@@ -385,6 +403,14 @@ class SQPILC(Policy):
         self.jacobian = jacobian
         self.constant_jacobian = constant_jacobian
         self.feasible_start = feasible_start
+        if window is not None:
+            window = check_int(window, "window")
+            if formulation != "condensed":
+                raise ValueError("window needs formulation='condensed': it speeds up the condensed Hessian's "
+                                 "F^T Q F, which the full form does not form")
+            if eqx.is_array(jacobian):
+                _window.check(jacobian, problem.n_samples, window)
+        self.window = window
         if uncertainty is not None:
             if not isinstance(uncertainty, Uncertainty):
                 raise ValueError(f"uncertainty must be a jaxilc.Uncertainty, got {type(uncertainty).__name__}")
@@ -442,6 +468,9 @@ class SQPILC(Policy):
                 warnings.warn(f"u0 is {excess:.3g} (relative) over a v/a/j limit: apply "
                               "policy.first_input(u0) before the first experiment so that every input "
                               "meets the limits", stacklevel=2)
+        if self.window is not None and is_concrete(u0) and is_concrete(F0 := self._jacobian_at(u0)):
+            _window.check(F0, self.problem.n_samples, self.window,
+                          *((self.model, u0) if isinstance(self.jacobian, str) else ()))
         kept, qp = self._keep(u0) if self.constant_jacobian else (None, None)
         return ILCState(
             u=u0,
@@ -463,7 +492,7 @@ class SQPILC(Policy):
                           "later measurement may then be outside)", stacklevel=3)
 
     def _jacobian_at(self, u: jax.Array) -> jax.Array:
-        return jacobian_at(self.model, self.jacobian, u)
+        return jacobian_at(self.model, self.jacobian, u, self.window)
 
     def _keep(self, u0: jax.Array) -> tuple[KeptQP, QP | None]:
         """What a constant Jacobian fixes, and a condensed QP with its ``P`` and rows (for
@@ -473,7 +502,7 @@ class SQPILC(Policy):
         if self.formulation == "full":
             return KeptQP(F, None, None), None
         qp = build_condensed(self.problem, u0, self.problem.target, self.problem.target, F, R,
-                             self._output_rows(F, self.problem.target, 1.0))
+                             self._output_rows(F, self.problem.target, 1.0), self.window)
         return KeptQP(F, qp.P, qp.C), qp
 
     def _bands(self, m_u: int) -> Bands:
@@ -511,7 +540,7 @@ class SQPILC(Policy):
         R = self._hessian_u(u, state.lam)
         if self.formulation == "condensed":
             eta = jnp.asarray(self.step_size(state.k + 1), jnp.float64)
-            qp = build_condensed(self.problem, u, p, y, F, R, self._output_rows(F, y, eta))
+            qp = build_condensed(self.problem, u, p, y, F, R, self._output_rows(F, y, eta), self.window)
         else:
             qp = build_full(self.problem, u, p, y, F, R)
         if kept is not None and self.formulation == "condensed":

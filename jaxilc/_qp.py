@@ -29,6 +29,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jaxilc import _window
 from jaxilc._problem import TrackingProblem
 
 
@@ -123,13 +124,14 @@ def build_full(problem, u, p, y, F, R) -> QP:
     )
 
 
-def build_condensed(problem, u, p, y, F, R, output_rows=None) -> QP:
+def build_condensed(problem, u, p, y, F, R, output_rows=None, window: int | None = None) -> QP:
     """The QP over ``Δu`` alone, ``Δp = FΔu + (y - p)`` substituted. ``output_rows`` (an
     :class:`jaxilc._robust.OutputRows`) replaces the workspace rows ``F`` (bounds ``W - y``)
-    and may add variables after ``Δu`` (the robust step's scale)."""
+    and may add variables after ``Δu`` (the robust step's scale). ``window``: ``F`` is zero
+    outside a causal window of that many samples (:mod:`jaxilc._window`)."""
     g_u, g_p = problem.cost_gradient(u, p)
     r = (y - p).ravel()
-    P = R + F.T @ _apply_output_weight(problem, F)
+    P = R + _window.gram(F, problem.Qa, problem.n_samples, window)
     # q = g_u + F^T (g_p + Q^T r): products with vectors only (and no transposed copy of F)
     q = g_u.ravel() + (g_p.ravel() + _apply_output_weight(problem, r[:, None], transpose=True)[:, 0]) @ F
     G, lo, hi = limit_rows(problem, u)
@@ -162,9 +164,7 @@ def build_condensed(problem, u, p, y, F, R, output_rows=None) -> QP:
 
 def _apply_output_weight(problem, M, transpose=False):
     """``(2 I_N ⊗ Q_a) M`` (its transpose times ``M``) without forming the block-diagonal matrix."""
-    N, m = problem.n_samples, problem.n_outputs
-    Qa = problem.Qa.T if transpose else problem.Qa
-    return (2.0 * jnp.einsum("ab,ibk->iak", Qa, M.reshape(N, m, -1))).reshape(N * m, -1)
+    return _window.weighted(problem.Qa.T if transpose else problem.Qa, M)
 
 
 def step_from_full(problem, sol: QPSolution, n_u: int) -> Step:

@@ -127,10 +127,19 @@ def windowed_jacobian(model: WindowedMLP, base: Callable[[jax.Array], jax.Array]
         m = A.shape[1]
         A_lag = A[:, :, : (W - 1) * m_u].reshape(N, m, W - 1, m_u).transpose(0, 2, 1, 3)
         A_now = A[:, :, (W - 1) * m_u :] + A_lag.sum(axis=1)
-        rows = jnp.arange(N)
-        cols = jnp.maximum(rows[:, None] - jnp.arange(1, W)[None, :], 0)
-        J = jnp.zeros((N, N, m, m_u), A.dtype).at[rows[:, None], cols].add(-A_lag)
-        J = J.at[rows, rows].add(A_now).transpose(0, 2, 1, 3).reshape(N * m, N * m_u)
+        # J[t, s] = -A_lag[t, t - s] for 1 <= t - s < W, plus A_now[t] at s = t, and at s = 0
+        # the lags that reach before the trial (u(t - l < 0) = u(0)): one gather, no scatter
+        t, s = np.arange(N)[:, None], np.arange(N)[None, :]
+        lag = t - s
+        A_pad = jnp.concatenate([jnp.zeros_like(A_lag[:, :1]), A_lag], axis=1)  # index = lag
+        before = jnp.cumsum(A_pad[:, ::-1], axis=1)[:, ::-1]  # sum over lags >= index
+        before = jnp.concatenate([before, jnp.zeros_like(before[:, :1])], axis=1)
+        clamped = before[np.arange(N), np.minimum(np.arange(N) + 1, W)]  # lags l > t, (N, m, m_u)
+        inside = ((lag >= 1) & (lag < W))[:, :, None, None]
+        J = (jnp.where(inside, -A_pad[t, np.clip(lag, 0, W - 1)], 0.0)
+             + jnp.where((lag == 0)[:, :, None, None], A_now[:, None], 0.0)
+             - jnp.where((s == 0)[:, :, None, None], clamped[:, None], 0.0))
+        J = J.transpose(0, 2, 1, 3).reshape(N * m, N * m_u)
         if base_jacobian is not None:
             J = J + base_jacobian(u)
         elif base is not None:

@@ -18,6 +18,7 @@ from jaxilc.stage._inputs import INITIAL_INPUTS as INITIAL_INPUTS
 from jaxilc.stage._inputs import initial_input as initial_input
 from jaxilc.stage._models import MODELS as MODELS
 from jaxilc.stage._models import PAIRS_ALONG as PAIRS_ALONG
+from jaxilc.stage._models import WINDOWS as WINDOWS
 from jaxilc.stage._models import TrainingSettings as TrainingSettings
 from jaxilc.stage._models import errors_along as errors_along
 from jaxilc.stage._models import load_jacobian as load_jacobian

@@ -17,7 +17,7 @@ import numpy as np
 from jaxilc._checks import as_array, check_int, check_nonnegative
 from jaxilc.stage import _target
 from jaxilc.stage._inputs import INITIAL_INPUTS, initial_input
-from jaxilc.stage._models import load_jacobian, load_model
+from jaxilc.stage._models import WINDOWS, load_jacobian, load_model
 from jaxilc.stage._stages import check_stage, plant
 from jaxilc.stage._target import TARGET_ROUNDING, TARGET_SCALE
 
@@ -234,7 +234,8 @@ def study(settings: Settings, derivatives: str, start: str = "constant_velocity"
                            step_size=jaxilc.power_decay(settings.eta0, settings.c),
                            jacobian=load_jacobian(name, stage=settings.stage), constant_jacobian=name == "lm",
                            solver=jaxilc.QPSolver("auto", max_active=settings.max_active),
-                           feasible_start=False)  # the paper's protocol: each start applied as it is
+                           feasible_start=False,  # the paper's protocol: each start applied as it is
+                           window=WINDOWS.get(name))
     return jaxilc.study(policy, machine(settings.truth, settings.stage),
                         initial_input(start, **letter, stage=settings.stage), iterations=settings.iterations,
                         realizations=settings.realizations, noise_std=settings.noise_std, seed=settings.seed,
