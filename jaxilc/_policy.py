@@ -163,10 +163,12 @@ def check_tol(tol) -> jax.Array:
 
 
 def check_input(problem: TrackingProblem, u, name: str = "u0", model: Plant | None = None,
-                square_law: str | None = None) -> jax.Array:
+                square_law: str | None = None, window: int | None = None, jacobian="fwd") -> jax.Array:
     """``u`` as float64 after checking its shape against ``problem`` (samples, input axes),
-    against ``model``'s output where one is given, and, for a ``square_law`` (its name, for
-    the error), against the outputs."""
+    against ``model``'s output where one is given, for a ``square_law`` (its name, for
+    the error) against the outputs, and with a ``window`` and a ``"fwd"``/``"rev"``
+    ``jacobian`` the model's compressed Jacobian at ``u`` where ``u`` is concrete
+    (:func:`jaxilc._window.check_compressed`)."""
     u = as_trajectory(u, name)
     N = problem.n_samples
     if u.shape[0] != N:
@@ -179,6 +181,8 @@ def check_input(problem: TrackingProblem, u, name: str = "u0", model: Plant | No
         check_shape(u.shape, problem.target.shape, name, f"{square_law} (as many inputs as outputs)")
     if model is not None:
         check_shape(jax.eval_shape(model, u).shape, problem.target.shape, "model output", "the target")
+    if window is not None and isinstance(jacobian, str) and is_concrete(u):
+        _window.check_compressed(model, u, jacobian, window)
     return u
 
 
@@ -246,7 +250,8 @@ class Policy(eqx.Module):
         """``u`` as float64 after checking its shape against the problem, against the
         policy's ``model`` where it has one, and against the outputs for a
         :attr:`square_law` (:func:`check_input`)."""
-        return check_input(self.problem, u, name, getattr(self, "model", None), self.square_law)
+        return check_input(self.problem, u, name, getattr(self, "model", None), self.square_law,
+                           getattr(self, "window", None), getattr(self, "jacobian", "fwd"))
 
     def check_start(self, u0, y0) -> tuple[jax.Array, jax.Array]:
         """``(u0, y0)`` for :meth:`init`, checked against the problem."""
@@ -320,9 +325,12 @@ class SQPILC(Policy):
             JVPs (``window·m`` VJPs) instead of ``N·m_u`` (``N·m``), and the condensed
             Hessian's :math:`F^\top Q F` is formed by blocks in :math:`O(N\,\mathrm{window}^2)`
             instead of :math:`O(N^3)` where that is cheaper (:mod:`jaxilc._window`). The
-            same QP, to round-off. :meth:`init` checks it where ``u0`` is concrete (the
-            Jacobian at ``u0`` is zero outside the window, and one random JVP of the model
-            agrees with it) and raises otherwise. Condensed form only.
+            same QP, to round-off. With ``"fwd"``/``"rev"`` the start is checked (by
+            :func:`jaxilc.run`, :func:`jaxilc.study` and :meth:`init`, where ``u0`` is
+            concrete): one random JVP of the model must agree with the compressed Jacobian,
+            else it raises. A constant ``jacobian`` array must be zero outside the window
+            (checked here); a ``jacobian`` function is taken as it is (the product reads
+            only its band). Condensed form only.
         uncertainty: an :class:`~jaxilc.Uncertainty`: robust output constraints. The
             workspace then holds for the next *measured* output of every machine in that
             set, on the applied step :math:`\eta_k\Delta u` (a block of rows for each
@@ -468,9 +476,6 @@ class SQPILC(Policy):
                 warnings.warn(f"u0 is {excess:.3g} (relative) over a v/a/j limit: apply "
                               "policy.first_input(u0) before the first experiment so that every input "
                               "meets the limits", stacklevel=2)
-        if self.window is not None and is_concrete(u0) and is_concrete(F0 := self._jacobian_at(u0)):
-            _window.check(F0, self.problem.n_samples, self.window,
-                          *((self.model, u0) if isinstance(self.jacobian, str) else ()))
         kept, qp = self._keep(u0) if self.constant_jacobian else (None, None)
         return ILCState(
             u=u0,

@@ -12,7 +12,7 @@ block lower-banded: :math:`F_{ts} = \partial y(t) / \partial u(s) = 0` unless
   input axis) can be summed into one tangent: :math:`W m_u` forward passes
   (``jax.jvp``) give every entry of the band, where ``jax.jacfwd`` takes :math:`N m_u`.
   In reverse mode the rows are compressed alike (:math:`W m` passes of ``jax.vjp``).
-- **The Gram matrix by blocks.** In blocks of :math:`B = \max(W - 1, 1)` samples,
+- **The Gram matrix by blocks.** In blocks of :math:`B \ge W - 1` samples (at most 32 blocks),
   :math:`F` is block lower-bidiagonal (:math:`F_{ij} = 0` unless :math:`j \in \{i-1, i\}`),
   so :math:`P = F^\top Q F` (:math:`Q = I_N \otimes Q_a`, block diagonal) is block
   tridiagonal with
@@ -39,6 +39,14 @@ def band_mask(n_samples: int, window: int) -> np.ndarray:
     return (lag >= 0) & (lag < window)
 
 
+def _seeds(n_samples: int, window: int, axes: int) -> np.ndarray:
+    """``(window·axes, N, axes)``: per (colour, axis) the tangent that is 1 on that axis at
+    every sample of that colour (``t mod window``)."""
+    colour = np.arange(n_samples) % window
+    same = colour[None, :, None] == np.arange(window)[:, None, None]  # (colour, t, 1)
+    return (same[:, None] * np.eye(axes)[None, :, None, :]).reshape(window * axes, n_samples, axes)
+
+
 def jacobian(model, u: jax.Array, mode: str, window: int) -> jax.Array:
     r""":math:`F = \partial\, \mathrm{vec}\, f(u) / \partial\, \mathrm{vec}\, u` of a model with
     window ``window``, from ``window·m_u`` JVPs (``mode="fwd"``) or ``window·m`` VJPs
@@ -46,27 +54,30 @@ def jacobian(model, u: jax.Array, mode: str, window: int) -> jax.Array:
     N, m_u = u.shape
     W = min(window, N)
     colour = np.arange(N) % W
-    mask = band_mask(N, W)
+    mask = band_mask(N, W)[:, None, :, None]
     if mode == "fwd":
-        seeds = (colour[None, :, None] == np.arange(W)[:, None, None])[:, None] * np.eye(m_u)[None, :, None, :]
-        seeds = jnp.asarray(seeds.reshape(W * m_u, N, m_u), u.dtype)  # (colour, axis) -> tangent (N, m_u)
-        outs = jax.vmap(lambda v: jax.jvp(model, (u,), (v,))[1])(seeds)  # (W m_u, N, m)
+        outs = jax.vmap(lambda v: jax.jvp(model, (u,), (v,))[1])(jnp.asarray(_seeds(N, W, m_u), u.dtype))
         m = outs.shape[-1]
         G = outs.reshape(W, m_u, N, m).transpose(2, 3, 0, 1)  # [t, b, colour of s, a]
-        F = G[:, :, colour, :] * mask[:, None, :, None]  # [t, b, s, a]
-        return F.reshape(N * m, N * m_u)
+        return (G[:, :, colour, :] * mask).reshape(N * m, N * m_u)
     y, pullback = jax.vjp(model, u)
     m = y.shape[1]
-    seeds = (colour[None, :, None] == np.arange(W)[:, None, None])[:, None] * np.eye(m)[None, :, None, :]
-    seeds = jnp.asarray(seeds.reshape(W * m, N, m), y.dtype)  # (colour of t, axis) -> cotangent (N, m)
-    rows = jax.vmap(lambda w: pullback(w)[0])(seeds)  # (W m, N, m_u)
+    rows = jax.vmap(lambda w: pullback(w)[0])(jnp.asarray(_seeds(N, W, m), y.dtype))  # (W m, N, m_u)
     G = rows.reshape(W, m, N, m_u)  # [colour of t, b, s, a]
-    F = G[colour] * mask[:, None, :, None]
-    return F.reshape(N * m, N * m_u)
+    return (G[colour] * mask).reshape(N * m, N * m_u)
+
+
+MAX_BLOCKS = 32  # the block product is unrolled: a short window gets longer blocks, not more of them
+
+
+def _block_size(n_samples: int, window: int) -> int:
+    """Samples per block: at least ``window - 1`` (so that ``F`` is block bidiagonal), and
+    at most :data:`MAX_BLOCKS` blocks."""
+    return max(window - 1, -(-n_samples // MAX_BLOCKS), 1)
 
 
 def _blocks_pay(n_samples: int, window: int) -> bool:
-    B = max(window - 1, 1)
+    B = _block_size(n_samples, window)
     return 3 * -(-n_samples // B) * B**3 < n_samples**3
 
 
@@ -86,7 +97,7 @@ def gram(F: jax.Array, Qa: jax.Array, n_samples: int, window: int | None) -> jax
         return F.T @ weighted(Qa, F)
     N = n_samples
     m, m_u = F.shape[0] // N, F.shape[1] // N
-    B = max(window - 1, 1)
+    B = _block_size(N, window)
     edges = [*range(0, N, B), N]
     nb = len(edges) - 1
     width = [(edges[j + 1] - edges[j]) * m_u for j in range(nb)]
@@ -108,11 +119,8 @@ def gram(F: jax.Array, Qa: jax.Array, n_samples: int, window: int | None) -> jax
     return jnp.concatenate(rows, axis=0)
 
 
-def check(F, n_samples: int, window: int, model=None, u=None) -> None:
-    """Raise where ``F`` (concrete) is not zero outside ``window``'s band, or, with
-    ``model`` and ``u``, where one random JVP of ``model`` at ``u`` disagrees with
-    :math:`F v` (a model whose memory is longer than the window: the compressed Jacobian
-    then mixes columns)."""
+def check(F, n_samples: int, window: int) -> None:
+    """Raise where the concrete ``F`` is not zero outside ``window``'s band."""
     N = n_samples
     m, m_u = F.shape[0] // N, F.shape[1] // N
     F4 = np.asarray(F).reshape(N, m, N, m_u)
@@ -122,16 +130,24 @@ def check(F, n_samples: int, window: int, model=None, u=None) -> None:
         raise ValueError(f"window={window} but the Jacobian has entries up to {outside:.3g} (largest entry "
                          f"{scale:.3g}) outside it: an output depends on an input more than window - 1 samples "
                          "before it, or after it")
-    if model is None:
-        return
+
+
+def check_compressed(model, u: jax.Array, mode: str, window: int) -> None:
+    r"""Raise where one random JVP of ``model`` at the concrete ``u`` disagrees with
+    :math:`F v` for the compressed Jacobian :math:`F` (a model whose memory is longer than
+    ``window``: the compression then mixes columns). One compiled program."""
+
+    @jax.jit
+    def both(u, v):
+        return jax.jvp(model, (u,), (v,))[1].ravel(), jacobian(model, u, mode, window) @ v.ravel()
+
     v = jax.random.normal(jax.random.key(0), u.shape, u.dtype)
-    exact = jax.jvp(model, (u,), (v,))[1]
+    exact, banded = both(u, v)
     if isinstance(exact, jax.core.Tracer):  # a model that closes over traced values: nothing to look at
         return
-    exact = np.asarray(exact).ravel()
-    banded = np.asarray(F) @ np.asarray(v).ravel()
-    error = float(np.max(np.abs(exact - banded)))
-    if error > 1e-8 * max(float(np.max(np.abs(exact))), 1e-300):
+    exact, banded = np.asarray(exact), np.asarray(banded)
+    error, size = float(np.max(np.abs(exact - banded))), float(np.max(np.abs(exact)))
+    if error > 1e-8 * max(size, 1e-300):
         raise ValueError(f"window={window} but the model's derivative along a random direction differs from the "
-                         f"windowed Jacobian's by {error:.3g} (of {float(np.max(np.abs(exact))):.3g}): its output "
-                         "depends on inputs more than window - 1 samples before it (or after it)")
+                         f"windowed Jacobian's by {error:.3g} (of {size:.3g}): its output depends on inputs more than "
+                         "window - 1 samples before it (or after it)")

@@ -35,7 +35,7 @@ def test_the_compressed_jacobian_is_jacfwd(mode, N, window):
     np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-15 * float(jnp.max(jnp.abs(expected))))
 
 
-@pytest.mark.parametrize("N,window,m,m_u", [(40, 7, 2, 3), (33, 5, 1, 2), (30, 1, 3, 1), (20, 12, 2, 2), (10, 3, 2, 2)])
+@pytest.mark.parametrize("N,window,m,m_u", [(40, 7, 2, 3), (33, 5, 1, 2), (30, 1, 3, 1), (100, 2, 2, 1), (20, 12, 2, 2), (10, 3, 2, 2)])
 def test_the_block_product_is_the_dense_one(N, window, m, m_u):
     rng = np.random.default_rng(N)
     F = rng.standard_normal((N, m, N, m_u)) * _window.band_mask(N, window)[:, None, :, None]
@@ -82,12 +82,12 @@ def test_a_wrong_window_is_refused_by_name():
     u0 = problem.target
     with pytest.raises(ValueError, match="window=3 but the model's derivative"):  # compressed Jacobian mixes columns
         jaxilc.SQPILC(problem, model, window=3).init(u0, model(u0))
-    with pytest.raises(ValueError, match="window=3 but the Jacobian has entries"):  # a function: its F is checked
-        jaxilc.SQPILC(problem, model, jacobian=lambda u: jaxilc.model_jacobian(model, u), window=3).init(u0, model(u0))
     with pytest.raises(ValueError, match="window=3 but the Jacobian has entries"):  # an array: at construction
         jaxilc.SQPILC(problem, model, jacobian=jaxilc.model_jacobian(model, u0), window=3)
     with pytest.raises(ValueError, match="window must be"):
         jaxilc.SQPILC(problem, model, window=0)
     with pytest.raises(ValueError, match="window needs formulation='condensed'"):
         jaxilc.SQPILC(problem, model, window=6, formulation="full")
+    with pytest.raises(ValueError, match="window=3 but the model's derivative"):  # run checks before it compiles
+        jaxilc.run(jaxilc.SQPILC(problem, model, window=3), model, u0, 2)
     jaxilc.SQPILC(problem, model, window=6).init(u0, model(u0))  # the right one passes

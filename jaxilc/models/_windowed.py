@@ -132,9 +132,8 @@ def windowed_jacobian(model: WindowedMLP, base: Callable[[jax.Array], jax.Array]
         t, s = np.arange(N)[:, None], np.arange(N)[None, :]
         lag = t - s
         A_pad = jnp.concatenate([jnp.zeros_like(A_lag[:, :1]), A_lag], axis=1)  # index = lag
-        before = jnp.cumsum(A_pad[:, ::-1], axis=1)[:, ::-1]  # sum over lags >= index
-        before = jnp.concatenate([before, jnp.zeros_like(before[:, :1])], axis=1)
-        clamped = before[np.arange(N), np.minimum(np.arange(N) + 1, W)]  # lags l > t, (N, m, m_u)
+        reach_before = jnp.asarray(np.arange(W)[None, :] > np.arange(N)[:, None], A.dtype)  # lag l > t
+        clamped = jnp.sum(reach_before[:, :, None, None] * A_pad, axis=1)  # (N, m, m_u)
         inside = ((lag >= 1) & (lag < W))[:, :, None, None]
         J = (jnp.where(inside, -A_pad[t, np.clip(lag, 0, W - 1)], 0.0)
              + jnp.where((lag == 0)[:, :, None, None], A_now[:, None], 0.0)
