@@ -20,7 +20,9 @@ the command, the machine and the date.
 3. Long trials: a rounded square traced at one speed (binding a/j limits), the demo's
    servo as the machine, its nonlinear model (changing Jacobian) and its linearisation
    (constant), N = 314, 628, 2000 (and 5000 without ``--quick``), 2 axes, η0 = 1: seconds per
-   iteration and the growth exponent in N.
+   iteration, the growth exponent in N, the process's peak memory, and up to
+   ``--compare-up-to`` (2000) DAQP kept on the same QPs, ProxSuite dense and CasADi + OSQP on
+   the first, with the error against Clarabel on the first.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import datetime
 import os
 import platform
 import re
+import resource
 import statistics
 import sys
 import time
@@ -78,7 +81,8 @@ class KeptDAQP:
 
 
 def step_times(policy, plant, u0, count, repeats):
-    """(times of policy.step, statuses, paths, QPs with their Δu) over the first ``count`` iterations."""
+    """(times of policy.step, statuses, paths, QPs with their Δu, states, measurements) over
+    the first ``count`` iterations."""
     pairs = along_a_run(policy, plant, u0, count, noise=NOISE)
     out = []
     for state, y in pairs:
@@ -88,6 +92,24 @@ def step_times(policy, plant, u0, count, repeats):
         out.append((t, int(info.status), int(info.qp_path), jaxilc.qp.QP(*(np.array(a) for a in qp)),
                     np.asarray(info.du).ravel(), state, y))
     return out
+
+
+def timed_run(policy, plant, u0, count, keep_qps):
+    """A run of ``count`` steps, each timed once as it runs (the first compiles): rows of
+    (seconds, status, path, QP, Δu); the QPs (numpy) only with ``keep_qps``, and the first
+    step's state and measurement. A long trial's QPs hold gigabytes: nothing else is kept."""
+    key = jax.random.key(0)
+    measure = jax.jit(lambda u, k: plant(u) + NOISE * jax.random.normal(k, u.shape))
+    y = measure(u0, key)
+    state = policy.init(u0, y)
+    rows, first = [], (state, y)
+    for i in range(count):
+        qp = jaxilc.qp.QP(*(np.array(a) for a in policy.build_subproblem(state, y)[0])) if keep_qps else None
+        t0 = time.perf_counter()
+        state, info = jax.block_until_ready(policy.step(state, y))
+        rows.append((time.perf_counter() - t0, int(info.status), int(info.qp_path), qp, np.asarray(info.du).ravel()))
+        y = measure(policy.input(state), jax.random.fold_in(key, i + 1))
+    return rows, first
 
 
 def letter(args, lines, verdicts):
@@ -172,22 +194,44 @@ def batches(args, lines):
 
 def long_trials(args, lines):
     sizes = args.sizes or ((314, 628, 2000) + (() if args.quick else (5000,)))
-    lines += ["", "| long trials (square, servo, η0 = 1) | N | s per iteration | path | rejected |",
-              "|---|---:|---:|---|---:|"]
+    lines += ["", ("| long trials (square, servo, η0 = 1) | N | jaxilc s per iteration | path | rejected | DAQP kept | "
+                   "ProxSuite dense (1st QP) | CasADi+OSQP (1st QP) | jaxilc / DAQP | max err jaxilc | peak memory GB |"),
+              "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     seconds = {}
     for N in sizes:
         sq, plant, models = long_trial(N)
-        target = sq.target
         for name, (model, constant) in models.items():
             policy = jaxilc.SQPILC(sq, model, step_size=jaxilc.power_decay(1.0, 0.5), constant_jacobian=constant)
-            count = 2 if N >= 2000 else 4
+            count = 3 if N >= 2000 else 5
+            compare = N <= args.compare_up_to
             t0 = time.perf_counter()
-            rows = step_times(policy, plant, target, count, 1)
-            t = statistics.median([r[0] for r in rows[1:]] or [rows[0][0]])
+            rows, (state0, y0) = timed_run(policy, plant, sq.target, count, keep_qps=compare)
+            t = statistics.median([r[0] for r in rows[1:]])  # the first step compiles
             seconds[name, N] = t
             paths = sorted({jaxilc.Path(r[2]).name.lower() for r in rows})
-            lines.append(f"| {name} | {N} | {t:.3f} | {', '.join(paths)} | {sum(r[1] != 0 for r in rows)} of {len(rows)} |")
+            cells = ["–"] * 5
+            if compare:
+                daqp, t_daqp, err = KeptDAQP(), [], []
+                for i, (_, status, _, qp, du) in enumerate(rows):
+                    t_daqp.append(daqp(qp, not constant)[0])
+                    ref = clarabel(qp) if i == 0 else None
+                    if ref is not None and status == 0:
+                        err.append(np.abs(du - ref).max() / np.abs(ref).max())
+                t_prox = proxsuite_dense(rows[0][3], 1)[0]
+                t_cas = None if args.skip_casadi else casadi_osqp(policy, state0, y0, 1)[0]
+                t_d = statistics.median(t_daqp[1:] or t_daqp)
+                cells = [f"{t_d:.3f}", f"{t_prox:.2f}", "–" if t_cas is None else f"{t_cas:.2f}", f"{t / t_d:.2f}",
+                         f"{max(err):.1e}" if err else "–"]
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB: this process so far
+            lines.append(f"| {name} | {N} | **{t:.3f}** | {', '.join(paths)} | {sum(r[1] != 0 for r in rows)} of "
+                         f"{len(rows)} | " + " | ".join(cells) + f" | {peak:.1f} |")
             print(lines[-1], f"({time.perf_counter() - t0:.0f} s with compiles)", flush=True)
+            del rows, state0, y0
+    lines += ["", ("jaxilc: each step timed once as a run takes it, the median over the steps after the first "
+                   "(which compiles); DAQP kept: the median over the QPs after the first (`update` and a hot start; "
+                   "its set-up on the first is not timed); the error is `max|Δu − Δu_ref| / max|Δu_ref|` against Clarabel at "
+                   "1e-12 on the first QP; the peak memory is this process's largest resident size so far "
+                   f"(it only grows); comparisons up to N = {args.compare_up_to}.")]
     for name in models:
         Ns = [N for N in sizes if (name, N) in seconds]
         slope = np.polyfit(np.log(Ns), np.log([seconds[name, N] for N in Ns]), 1)[0]
@@ -203,6 +247,8 @@ def main():
     parser.add_argument("--iterations", type=int, default=10, help="letter iterations timed (default 10)")
     parser.add_argument("--nl1-once", action="store_true", help="NL1 from the constant-velocity start only")
     parser.add_argument("--sizes", type=int, nargs="+", help="long-trial lengths N (default 314 628 2000 5000)")
+    parser.add_argument("--compare-up-to", type=int, default=2000,
+                        help="long trials: the other solvers on the QPs up to this N (default 2000)")
     parser.add_argument("--skip", nargs="*", default=[], choices=("letter", "batches", "long"))
     parser.add_argument("--write", metavar="PAGE", help="put the tables into PAGE between its markers")
     args = parser.parse_args()

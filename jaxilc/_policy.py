@@ -62,13 +62,14 @@ Plant = Callable[[jax.Array], jax.Array]
 
 
 class KeptQP(NamedTuple):
-    r"""What a constant Jacobian fixes for a whole run: ``F``, the condensed Hessian
-    :math:`P = R + F^\top Q F` and the rows ``C``. Only ``q`` and the bounds change between
-    QPs."""
+    r"""What a constant Jacobian fixes for a whole run: ``F`` and the condensed Hessian
+    :math:`P = R + F^\top Q F`. The rows ``C`` are fixed too, but are built in each step
+    instead of kept: the solvers inside XLA read the difference rows only through
+    :class:`~jaxilc.qp.Bands` and the workspace rows from their own set-up, so the dense
+    copy is never formed (at N = 5000, 2 axes, it would hold 3.2 GB)."""
 
     F: jax.Array
     P: jax.Array
-    C: jax.Array
 
 
 class ILCState(NamedTuple):
@@ -505,10 +506,10 @@ class SQPILC(Policy):
         F = self._jacobian_at(u0)
         R, _ = self.problem.cost_hessian(u0.shape[1])
         if self.formulation == "full":
-            return KeptQP(F, None, None), None
+            return KeptQP(F, None), None
         qp = build_condensed(self.problem, u0, self.problem.target, self.problem.target, F, R,
                              self._output_rows(F, self.problem.target, 1.0), self.window)
-        return KeptQP(F, qp.P, qp.C), qp
+        return KeptQP(F, qp.P), qp
 
     def _bands(self, m_u: int) -> Bands:
         """The condensed QP's leading rows: the v/a/j difference operators."""
@@ -549,7 +550,7 @@ class SQPILC(Policy):
         else:
             qp = build_full(self.problem, u, p, y, F, R)
         if kept is not None and self.formulation == "condensed":
-            qp = qp._replace(P=kept.P, C=kept.C)  # the builder's own P and C are dead code
+            qp = qp._replace(P=kept.P)  # the builder's own P is dead code
         return qp, F
 
     def _output_rows(self, F, y, eta):

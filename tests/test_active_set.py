@@ -255,7 +255,7 @@ def test_rows_as_basis_atoms_and_the_gram_matrix(step_scale):
     [A; C; I] x, the kept Gram matrix is B H Bᵀ, and solves with and without the structure
     agree."""
     from jaxilc._problem import difference_matrix
-    from jaxilc._solver._rows import Rows
+    from jaxilc._solver._rows import Rows, solve_rows
 
     N, m_u, dt = 12, 2, 0.1
     n_u = N * m_u
@@ -304,6 +304,28 @@ def test_rows_as_basis_atoms_and_the_gram_matrix(step_scale):
         assert int(status) == 0
         np.testing.assert_allclose(sol.x, plain.x, rtol=1e-10, atol=1e-13)
     assert np.sum(np.abs(np.asarray(plain.z)[G.shape[0]:]) > 0) >= 3  # rows after the banded ones active
+    # a kept H without the Gram matrix (a basis too large for it): H times rows gathered
+    # from H's rows where a row is made of units, multiplied where it has a dense part
+    no_gram = kept._replace(gram=None)
+    scale = jnp.asarray(rng.uniform(0.5, 2.0, size=idx.shape[0]))
+    scaled = scale[:, None] * rows.gather(idx)
+    H = np.asarray(kept.H)
+    np.testing.assert_allclose(solve_rows(no_gram, rows, idx, scale, scaled), H @ np.asarray(scaled).T,
+                               rtol=1e-12, atol=1e-12)
+    dense_part = np.array([not np.allclose(r[np.abs(r) > 0], np.round(r[np.abs(r) > 0])) or np.sum(r != 0) > 4
+                           for r in every[:, :n_u]])  # (the band rows' coefficients: ±1, ±2, ±3, over dt^k)
+    expected = np.concatenate([np.ones(2, bool), np.arange(m) >= G.shape[0] + 2 * n_u * step_scale,
+                               np.zeros(n, bool)])
+    np.testing.assert_array_equal(rows.dense_mask(), expected)
+    assert np.all(dense_part[expected]) and np.sum(dense_part) == np.sum(expected)
+    for i in (0, 3, G.shape[0] + 1, 2 + m - 1, 2 + m + 4):  # equality, banded, trust or dense, dense, box
+        one = solve_rows(no_gram, rows, idx[i : i + 1], scale[i : i + 1], scaled[i : i + 1])
+        np.testing.assert_allclose(one[:, 0], H @ np.asarray(scaled[i]), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rows.matvec(jnp.asarray(x), dense_rows=False), np.where(expected, 0.0, every @ x),
+                               rtol=1e-13, atol=1e-13)
+    sol, status, _ = jaxilc.qp.solve_qp(qp, "active_set", warm, state=kept_state(no_gram), bands=bands)
+    assert int(status) == 0
+    np.testing.assert_allclose(sol.x, plain.x, rtol=1e-10, atol=1e-13)
 
 
 def test_schur_factor_updates_equal_a_fresh_factorisation():

@@ -33,6 +33,12 @@ What makes it cheap for ILC:
   holds no ``(k, n)`` array: under ``vmap`` a batch shares each product with :math:`H`.
 - The leading rows may be declared banded difference operators (:class:`Bands`): their
   products cost :math:`O(n)`, not :math:`O(n\cdot m)`.
+- Without a Gram matrix (a per-QP set-up, or a basis too large for it), the rows with a
+  dense part (a workspace) are looked at only when no other row is violated (any violated
+  row may enter: the dual objective rises all the same), and with a kept :math:`H` a row
+  made of unit vectors (a banded row, the box) gets :math:`H n_p` from a few rows of
+  :math:`H`: most of its iterations then read no :math:`n \times n` array, only the
+  slots' :math:`Y`.
 - Hot start: the previous QP's :class:`WorkingSet` (same ``P`` and rows: the factor is
   reused as is) or else its multipliers give the first active set; rows whose multiplier
   is negative in the new QP are dropped, all at once (the survivors' factor computed
@@ -311,27 +317,40 @@ def _iteration(loop: _Loop, st: _State, max_iter) -> _State:
     kept, rows, norms, m_total, lo, hi = loop.kept, loop.rows, loop.kept.norms, loop.m_total, loop.lo, loop.hi
     used = st.idx >= 0
     # 1. a new violated row, if none is pending
-    g = rows.matvec(st.x) / norms
-    v_hi, v_lo = g - hi, lo - g
     scale = jnp.linalg.norm(st.x)
-    tol = loop.rtol * (scale + jnp.where(v_hi >= v_lo, jnp.abs(jnp.where(jnp.isfinite(hi), hi, 0.0)),
-                                         jnp.abs(jnp.where(jnp.isfinite(lo), lo, 0.0))))
-    viol = jnp.where(st.in_set, -jnp.inf, jnp.maximum(v_hi, v_lo) - tol)
-    p = jnp.argmax(viol).astype(jnp.int32)
     new = st.pend < 0
-    optimal = new & ~(viol[p] > 0)
-    s_new = jnp.where(v_hi[p] >= v_lo[p], 1.0, -1.0)
+
+    def most_violated(dense_rows):
+        """The most violated row (and its violation, its side), looking at the rows with a
+        dense part only with ``dense_rows``."""
+        g = rows.matvec(st.x, dense_rows) / norms
+        v_hi, v_lo = g - hi, lo - g
+        tol = loop.rtol * (scale + jnp.where(v_hi >= v_lo, jnp.abs(jnp.where(jnp.isfinite(hi), hi, 0.0)),
+                                             jnp.abs(jnp.where(jnp.isfinite(lo), lo, 0.0))))
+        skip = st.in_set if dense_rows else st.in_set | rows.dense_mask()
+        viol = jnp.where(skip, -jnp.inf, jnp.maximum(v_hi, v_lo) - tol)
+        p = jnp.argmax(viol).astype(jnp.int32)
+        return p, viol[p], jnp.where(v_hi[p] >= v_lo[p], 1.0, -1.0)
+
+    if kept.gram is None and rows.dense_mask().any():
+        # without a Gram matrix a product with the dense rows reads all of them: they are
+        # looked at only when no other row is violated (any violated row may enter)
+        p, worst, s_new = most_violated(False)
+        p, worst, s_new = jax.lax.cond(new & ~(worst > 0), lambda: most_violated(True), lambda: (p, worst, s_new))
+    else:
+        p, worst, s_new = most_violated(True)
+    optimal = new & ~(worst > 0)
     pend = jnp.where(new, p, st.pend)
     pend_side = jnp.where(new, s_new, st.pend_side)
     mu_p = jnp.where(new, 0.0, st.mu_p)
-    n_new = rows.normals(p[None], s_new[None], norms)
-    y_new = solve_rows(kept, rows, p[None], (s_new / norms[p])[None], n_new)[:, 0]
+    n_pend = rows.normals(pend[None], pend_side[None], norms)
+    y_new = solve_rows(kept, rows, pend[None], (pend_side / norms[pend])[None], n_pend)[:, 0]
     y_p = jnp.where(new, y_new, st.y_p)
     if st.Y is not None:  # N_A H n_new and n_new^T H n_new
-        col_new, d_new = jnp.where(used, st.Y @ n_new[0], 0.0), jnp.dot(n_new[0], y_new)
+        col_new, d_new = jnp.where(used, st.Y @ n_pend[0], 0.0), jnp.dot(n_pend[0], y_new)
     else:
         col_new, d_new = gram_column(kept, rows, st.idx, jnp.where(used, st.side / norms[jnp.maximum(st.idx, 0)], 0.0),
-                                     p, s_new / norms[p])
+                                     pend, pend_side / norms[pend])
     col_p = jnp.where(new, col_new, st.col_p)
     d_p = jnp.where(new, d_new, st.d_p)
     # 2. one step towards it: dx = H (n_p - N_A^T r), n_p^T dx = d_p - col_p^T r
@@ -339,7 +358,7 @@ def _iteration(loop: _Loop, st: _State, max_iter) -> _State:
     dx = y_p - loop.h_normals_t(r, st.idx, st.side, st.Y)
     theta = d_p - jnp.dot(w, w)  # = d_p - col_p^T r
     reach = theta > 1e-14 * jnp.maximum(d_p, 1e-300)
-    v = pend_side * g[pend] - loop.bound_of(pend, pend_side)
+    v = jnp.dot(n_pend[0], st.x) - loop.bound_of(pend, pend_side)
     t_full = jnp.where(reach, jnp.maximum(v, 0.0) / jnp.where(reach, theta, 1.0), jnp.inf)
     blocking = used & (r > 1e-12 * jnp.max(jnp.abs(r), initial=0.0))
     ratios = jnp.where(blocking, st.mu / jnp.where(blocking, r, 1.0), jnp.inf)

@@ -177,18 +177,28 @@ class Rows(NamedTuple):
     def sizes(self):
         return self.A.shape[0], self.C.shape[0], self.C.shape[1]
 
-    def matvec(self, x):
-        parts = [self.A @ x] if self.A.shape[0] else []
+    def matvec(self, x, dense_rows: bool = True):
+        r""":math:`[A; C; I]\,x`; without ``dense_rows``, zero on the rows with a dense part
+        (:meth:`dense_mask`), which are then not read."""
+        product = (lambda M: M @ x) if dense_rows else (lambda M: jnp.zeros(M.shape[0], x.dtype))
+        parts = [product(self.A)] if self.A.shape[0] else []
         if self.bands is not None:
             parts.append(self.bands.apply(x))
         if self.bands is not None and self.bands.step_scale:
-            g = self.dense @ x
+            g = product(self.dense)
             shared = jnp.concatenate([x[:-1], x[:-1], g, g])
             parts.append(shared + self.C[self.bands.n_rows(x.shape[0]):, -1] * x[-1])
         elif self.dense.shape[0]:
-            parts.append(self.dense @ x)
+            parts.append(product(self.dense))
         parts.append(x)
-        return jnp.concatenate(parts)
+        g = jnp.concatenate(parts)
+        return g if dense_rows else jnp.where(self.dense_mask(), 0.0, g)
+
+    def dense_mask(self) -> np.ndarray:
+        """Which rows of ``[A; C; I]`` have a dense part (static)."""
+        n_eq, m, n = self.sizes
+        start = 0 if self.bands is None else self.bands.n_rows(n) + self.bands.n_trust(n)
+        return np.concatenate([np.ones(n_eq, bool), np.arange(m) >= start, np.zeros(n, bool)])
 
     def rmatvec(self, z):
         """:math:`[A; C; I]^\top z` (the transpose of :meth:`matvec`)."""
@@ -283,13 +293,22 @@ def solve_leading(kept: Setup, N, count):
 
 def solve_rows(kept: Setup, rows: Rows, idx, scale, N, count=None):
     """:math:`(P + \rho I)^{-1} N^\top` for the rows ``N = scale · rows[idx]``: gathered
-    from the kept Gram matrix where there is one, else solved (only for the first
-    ``count`` rows where the others are zero)."""
-    if kept.gram is None:
+    from the kept Gram matrix where there is one; with a kept ``H`` but no Gram matrix (a
+    basis too large for it), the rows made of unit vectors (banded rows, the box) gather
+    their few rows of ``H`` and only the dense rows are multiplied, when there is one among
+    them; else solved (only for the first ``count`` rows where the others are zero)."""
+    n = N.shape[1]
+    if kept.gram is not None:
+        cols, coefs = rows.atoms(idx)
+        return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
+    if kept.H is None:
         return kept.solve_P(N.T) if count is None else solve_leading(kept, N, count)
     cols, coefs = rows.atoms(idx)
-    n = N.shape[1]
-    return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
+    dense = cols[:, 0] >= n  # a row with a dense part: its first atom is after the units (Rows.atoms)
+    unit = (cols < n) & ~dense[:, None]
+    gathered = jnp.einsum("kun,ku->nk", kept.H[jnp.where(unit, cols, 0)], jnp.where(unit, scale[:, None] * coefs, 0.0))
+    return jax.lax.cond(jnp.any(dense), lambda: gathered + kept.H @ jnp.where(dense[:, None], N, 0.0).T,
+                        lambda: gathered)
 
 
 def gram_column(kept: Setup, rows: Rows, idx, scale, p, scale_p):
