@@ -21,8 +21,8 @@ the command, the machine and the date.
    servo as the machine, its nonlinear model (changing Jacobian) and its linearisation
    (constant), N = 314, 628, 2000 (and 5000 without ``--quick``), 2 axes, η0 = 1: seconds per
    iteration, the growth exponent in N, the process's peak memory, and up to
-   ``--compare-up-to`` (2000) DAQP kept on the same QPs, ProxSuite dense and CasADi + OSQP on
-   the first, with the error against Clarabel on the first.
+   ``--compare-up-to`` (2000) DAQP kept on the same QPs, and up to ``--others-up-to`` (628)
+   ProxSuite dense and CasADi + OSQP on the first, with the error against Clarabel on it.
 """
 
 from __future__ import annotations
@@ -214,13 +214,16 @@ def long_trials(args, lines):
                 daqp, t_daqp, err = KeptDAQP(), [], []
                 for i, (_, status, _, qp, du) in enumerate(rows):
                     t_daqp.append(daqp(qp, not constant)[0])
-                    ref = clarabel(qp) if i == 0 else None
+                    ref = clarabel(qp) if i == 0 and N <= args.others_up_to else None
                     if ref is not None and status == 0:
                         err.append(np.abs(du - ref).max() / np.abs(ref).max())
-                t_prox = proxsuite_dense(rows[0][3], 1)[0]
-                t_cas = None if args.skip_casadi else casadi_osqp(policy, state0, y0, 1)[0]
+                t_prox = t_cas = None
+                if N <= args.others_up_to:
+                    t_prox = proxsuite_dense(rows[0][3], 1)[0]
+                    t_cas = None if args.skip_casadi else casadi_osqp(policy, state0, y0, 1)[0]
                 t_d = statistics.median(t_daqp[1:] or t_daqp)
-                cells = [f"{t_d:.3f}", f"{t_prox:.2f}", "–" if t_cas is None else f"{t_cas:.2f}", f"{t / t_d:.2f}",
+                cells = [f"{t_d:.3f}", "–" if t_prox is None else f"{t_prox:.2f}",
+                         "–" if t_cas is None else f"{t_cas:.2f}", f"{t / t_d:.2f}",
                          f"{max(err):.1e}" if err else "–"]
             peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB: this process so far
             lines.append(f"| {name} | {N} | **{t:.3f}** | {', '.join(paths)} | {sum(r[1] != 0 for r in rows)} of "
@@ -231,7 +234,8 @@ def long_trials(args, lines):
                    "(which compiles); DAQP kept: the median over the QPs after the first (`update` and a hot start; "
                    "its set-up on the first is not timed); the error is `max|Δu − Δu_ref| / max|Δu_ref|` against Clarabel at "
                    "1e-12 on the first QP; the peak memory is this process's largest resident size so far "
-                   f"(it only grows); comparisons up to N = {args.compare_up_to}.")]
+                   f"(it only grows); DAQP up to N = {args.compare_up_to}, the others and the error up to "
+                   f"N = {args.others_up_to}.")]
     for name in models:
         Ns = [N for N in sizes if (name, N) in seconds]
         slope = np.polyfit(np.log(Ns), np.log([seconds[name, N] for N in Ns]), 1)[0]
@@ -248,7 +252,9 @@ def main():
     parser.add_argument("--nl1-once", action="store_true", help="NL1 from the constant-velocity start only")
     parser.add_argument("--sizes", type=int, nargs="+", help="long-trial lengths N (default 314 628 2000 5000)")
     parser.add_argument("--compare-up-to", type=int, default=2000,
-                        help="long trials: the other solvers on the QPs up to this N (default 2000)")
+                        help="long trials: DAQP kept on the same QPs up to this N (default 2000)")
+    parser.add_argument("--others-up-to", type=int, default=628,
+                        help="long trials: ProxSuite, CasADi + OSQP and Clarabel's reference up to this N (default 628)")
     parser.add_argument("--skip", nargs="*", default=[], choices=("letter", "batches", "long"))
     parser.add_argument("--write", metavar="PAGE", help="put the tables into PAGE between its markers")
     args = parser.parse_args()

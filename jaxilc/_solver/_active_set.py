@@ -91,6 +91,10 @@ SOLVED, MAX_ITER, INFEASIBLE, ERROR = (int(s) for s in (QPStatus.SOLVED, QPStatu
 SLOTS = 8
 assert SLOTS not in set(QPStatus)
 
+# entries of the dense rows (32 MB) above which an iteration looks at them only when no
+# other row is violated; smaller ones (the letter's 628 × 628) are looked at every iteration
+DEFER_DENSE = 2**22
+
 
 class _State(NamedTuple):
     x: jax.Array  # (n,) primal iterate
@@ -332,7 +336,7 @@ def _iteration(loop: _Loop, st: _State, max_iter) -> _State:
         p = jnp.argmax(viol).astype(jnp.int32)
         return p, viol[p], jnp.where(v_hi[p] >= v_lo[p], 1.0, -1.0)
 
-    if kept.gram is None and rows.dense_mask().any():
+    if kept.gram is None and rows.dense.size + rows.A.size > DEFER_DENSE:
         # without a Gram matrix a product with the dense rows reads all of them: they are
         # looked at only when no other row is violated (any violated row may enter)
         p, worst, s_new = most_violated(False)
