@@ -294,16 +294,16 @@ def solve_leading(kept: Setup, N, count):
 def solve_rows(kept: Setup, rows: Rows, idx, scale, N, count=None):
     """:math:`(P + \rho I)^{-1} N^\top` for the rows ``N = scale · rows[idx]``: gathered
     from the kept Gram matrix where there is one; with a kept ``H`` but no Gram matrix (a
-    basis too large for it), the rows made of unit vectors (banded rows, the box) gather
-    their few rows of ``H`` and only the dense rows are multiplied, when there is one among
-    them; else solved (only for the first ``count`` rows where the others are zero)."""
+    basis too large for it), fewer rows than ``n`` made of unit vectors (banded rows, the
+    box) gather their few rows of ``H`` and only the dense rows are multiplied, when there
+    is one among them; else solved (only for the first ``count`` rows where the others are zero)."""
     n = N.shape[1]
     if kept.gram is not None:
         cols, coefs = rows.atoms(idx)
         return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
-    if kept.H is None:
-        return kept.solve_P(N.T) if count is None else solve_leading(kept, N, count)
     cols, coefs = rows.atoms(idx)
+    if kept.H is None or cols.size >= n:  # (for many rows the product reads less than the gathers)
+        return kept.solve_P(N.T) if count is None else solve_leading(kept, N, count)
     dense = cols[:, 0] >= n  # a row with a dense part: its first atom is after the units (Rows.atoms)
     unit = (cols < n) & ~dense[:, None]
     gathered = jnp.einsum("kun,ku->nk", kept.H[jnp.where(unit, cols, 0)], jnp.where(unit, scale[:, None] * coefs, 0.0))
