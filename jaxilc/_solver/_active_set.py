@@ -33,9 +33,10 @@ What makes it cheap for ILC:
   holds no ``(k, n)`` array: under ``vmap`` a batch shares each product with :math:`H`.
 - The leading rows may be declared banded difference operators (:class:`Bands`): their
   products cost :math:`O(n)`, not :math:`O(n\cdot m)`.
-- Without a Gram matrix (a per-QP set-up, or a basis too large for it), the rows with a
-  dense part (a workspace) are looked at only when no other row is violated (any violated
-  row may enter: the dual objective rises all the same), and with a kept :math:`H` a row
+- Without a Gram matrix (a per-QP set-up, or a basis too large for it), large dense rows
+  (a long trial's workspace, beyond ``DEFER_DENSE`` entries) are looked at only when no
+  other row is violated (any violated row may enter: the dual objective rises all the
+  same), and with a kept :math:`H` a row
   made of unit vectors (a banded row, the box) gets :math:`H n_p` from a few rows of
   :math:`H`: most of its iterations then read no :math:`n \times n` array, only the
   slots' :math:`Y`.

@@ -298,10 +298,9 @@ def solve_rows(kept: Setup, rows: Rows, idx, scale, N, count=None):
     box) gather their few rows of ``H`` and only the dense rows are multiplied, when there
     is one among them; else solved (only for the first ``count`` rows where the others are zero)."""
     n = N.shape[1]
-    if kept.gram is not None:
-        cols, coefs = rows.atoms(idx)
-        return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
     cols, coefs = rows.atoms(idx)
+    if kept.gram is not None:
+        return jnp.einsum("nku,ku->nk", kept.gram[:n][:, cols], scale[:, None] * coefs)
     if kept.H is None or cols.size >= n:  # (for many rows the product reads less than the gathers)
         return kept.solve_P(N.T) if count is None else solve_leading(kept, N, count)
     dense = cols[:, 0] >= n  # a row with a dense part: its first atom is after the units (Rows.atoms)
