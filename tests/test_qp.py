@@ -98,6 +98,8 @@ def test_solve_qp_hands_the_solver_the_equilibrated_qp_when_scaling(linear_syste
     qp = build_condensed(problem, u, p, y, F, R)
     from jaxilc._solver import _active_set, _proxsuite, _qpsolvers
 
+    # an iteration limit no other test uses: a program of its own, traced with the spy
+    unique = {"max_iter": 9_973, "eps_abs": 1e-10 if backend != "active_set" else None}
     seen = []
     if backend == "active_set":  # runs inside XLA: record the rows it runs on from there
         original = _active_set.solve
@@ -110,18 +112,24 @@ def test_solve_qp_hands_the_solver_the_equilibrated_qp_when_scaling(linear_syste
     else:
         module = _proxsuite if backend == "proxsuite" else _qpsolvers
         original = module.solve
-        monkeypatch.setattr(module, "solve", lambda problems, *a: seen.extend(problems) or original(problems, *a))
-    ref, st_ref, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("clarabel", eps_abs=1e-12, scaling=False))
+        # the host module is looked up at call time, so a callback still in flight from an
+        # earlier test may land here: keep only the calls made with this test's own limit
+        def spy(problems, warms, cfg):
+            if cfg.max_iter == unique["max_iter"]:
+                seen.extend(problems)
+            return original(problems, warms, cfg)
+
+        monkeypatch.setattr(module, "solve", spy)
+    ref, st_ref, _ = jax.block_until_ready(
+        jaxilc.qp.solve_qp(qp, jaxilc.QPSolver("clarabel", eps_abs=1e-12, scaling=False)))
     seen.clear()
-    # an iteration limit no other test uses: a program of its own, traced with the spy
-    unique = {"max_iter": 9_973, "eps_abs": 1e-10 if backend != "active_set" else None}
     got, st, _ = jaxilc.qp.solve_qp(qp, jaxilc.QPSolver(backend, scaling=True, **unique))
     assert int(st) == int(st_ref) == jaxilc.Status.SOLVED
     row_norms = np.abs(np.asarray(seen[0].C)).max(1)
     assert np.abs(np.asarray(qp.C)).max(1).max() > 1e5 and 0.5 < row_norms.min() and row_norms.max() < 2.0
     np.testing.assert_allclose(got.x, ref.x, rtol=1e-6, atol=1e-6 * float(jnp.abs(ref.x).max()))
     seen.clear()
-    jaxilc.qp.solve_qp(qp, jaxilc.QPSolver(backend, scaling=False, **unique))
+    jax.block_until_ready(jaxilc.qp.solve_qp(qp, jaxilc.QPSolver(backend, scaling=False, **unique)))
     np.testing.assert_array_equal(np.asarray(seen[0].C), np.asarray(qp.C))
 
 
