@@ -9,9 +9,11 @@ SQP-ILC's last input, to see whether it finds a lower cost near it):
 
 - **the NLP**: :math:`\\min_u J(u, \\mathrm{NL2}(u))` under the v/a/j limits (linear rows) and
   the workspace (:math:`\\mathrm{NL2}(u) \\in \\mathcal W`, nonlinear), solved by IPOPT
-  (cyipopt) with exact first derivatives from JAX and IPOPT's limited-memory quasi-Newton
-  Hessian (``--hessian exact``: the Lagrangian's by ``jax.hessian``, about a minute an
-  evaluation on 2 cores), IPOPT's default tolerance 1e-8;
+  (cyipopt) with exact first derivatives from JAX and, as the Lagrangian's
+  Hessian: by default the Gauss–Newton one, :math:`R + F^\top Q F` with ``F`` NL2's
+  Jacobian (the model's curvature left out), or ``--hessian lbfgs`` (IPOPT's
+  limited-memory quasi-Newton) or ``exact`` (the Lagrangian's by ``jax.hessian``, about a
+  minute an evaluation on 2 cores); IPOPT's default tolerance 1e-8;
 - **SQP-ILC**: ``jaxilc.run`` of ``SQPILC(problem, NL2, jacobian=load_jacobian("nl2"))`` on
   NL2 itself, no noise, full steps (η = 1) and diminishing ones (η0 = 1, c = 0.5), ``K``
   iterations.
@@ -37,7 +39,7 @@ from jaxilc import stage
 from jaxilc._qp import limit_rows
 
 
-def nlp_optimum(problem, model, jacobian, u0, tol, exact_hessian, max_iter):
+def nlp_optimum(problem, model, jacobian, u0, tol, hessian, max_iter):
     """IPOPT on min J(u, model(u)) s.t. limits and workspace: (u*, seconds, iterations, status, message)."""
     shape, n = u0.shape, u0.size
     G, lo, hi = (np.asarray(a) for a in limit_rows(problem, jnp.zeros(shape)))  # lo <= G vec(u) <= hi
@@ -51,7 +53,13 @@ def nlp_optimum(problem, model, jacobian, u0, tol, exact_hessian, max_iter):
     def lagrangian(x, sigma, lam):
         return sigma * problem.cost(unflat(x), model(unflat(x))) + jnp.dot(lam, model(unflat(x)).ravel())
 
-    hess = jax.jit(jax.hessian(lagrangian))
+    R, Q = (np.asarray(a) for a in problem.cost_hessian(shape[1]))
+
+    def gauss_newton(x, sigma, lam):  # J's Hessian without the model's curvature, R + FᵀQF
+        F = jacobian(unflat(x))
+        return sigma * (R + F.T @ Q @ F)
+
+    hess = jax.jit(jax.hessian(lagrangian) if hessian == "exact" else gauss_newton)
     rows, cols = np.tril_indices(n)
     m_lin = G.shape[0]
     # the constraints' sparsity (IPOPT factors its KKT system sparsely): the limit rows' own
@@ -99,17 +107,17 @@ def nlp_optimum(problem, model, jacobian, u0, tol, exact_hessian, max_iter):
     x0 = np.asarray(u0).ravel()
     for fn in (f, grad, out, jac_out):  # compiled before the clock starts
         jax.block_until_ready(fn(x0))
-    if exact_hessian:
-        jax.block_until_ready(hess(x0, 1.0, np.zeros(ws_lo.size)))
-    else:
+    if hessian == "lbfgs":
         del NLP.hessianstructure, NLP.hessian
+    else:
+        jax.block_until_ready(hess(x0, 1.0, np.zeros(ws_lo.size)))
     iterations = []
     nlp = cyipopt.Problem(n=n, m=m_lin + ws_lo.size, problem_obj=NLP(), lb=np.full(n, -1e20), ub=np.full(n, 1e20),
                           cl=np.concatenate([lo, ws_lo]), cu=np.concatenate([hi, ws_hi]))
     nlp.add_option("tol", tol)
     nlp.add_option("max_iter", max_iter)
     nlp.add_option("print_level", 0)
-    if not exact_hessian:
+    if hessian == "lbfgs":
         nlp.add_option("hessian_approximation", "limited-memory")
     t0 = time.perf_counter()
     x, info = nlp.solve(x0)
@@ -122,7 +130,7 @@ def main():
     parser.add_argument("--iterations", type=int, default=200)
     parser.add_argument("--tol", type=float, default=1e-8, help="IPOPT's tol (its default)")
     parser.add_argument("--max-iter", type=int, default=1000, help="IPOPT's iteration limit")
-    parser.add_argument("--hessian", choices=("lbfgs", "exact"), default="lbfgs")
+    parser.add_argument("--hessian", choices=("gauss-newton", "lbfgs", "exact"), default="gauss-newton")
     args = parser.parse_args()
     problem, nl2, jac = stage.problem(), stage.load_model("nl2"), stage.load_jacobian("nl2")
     u0 = stage.initial_input("time_optimal")
@@ -135,22 +143,31 @@ def main():
         seconds = time.perf_counter() - t0
         rejected = int(jaxilc.Status.rejected(res.status).sum())
         rows.append((label, res.u[-1], res, seconds, f"{rejected} of {args.iterations} steps rejected"))
-    exact = args.hessian == "exact"
     for label, start in (("time-optimal start", u0), ("SQP-ILC's last input (c = 0.5)", rows[-1][1])):
-        u_nlp, t_nlp, its, status, message = nlp_optimum(problem, nl2, jac, start, args.tol, exact, args.max_iter)
+        u_nlp, t_nlp, its, status, message = nlp_optimum(problem, nl2, jac, start, args.tol, args.hessian, args.max_iter)
         rows.insert(len(rows) - 2, (f"NLP (IPOPT, {args.hessian} Hessian) from the {label}", u_nlp, None, t_nlp,
                                     f"{its} IPOPT iterations, status {status}: {message.decode()}"))
+    # stationarity of each answer: the full SQP step (η = 1) that the QP takes from it, zero
+    # exactly at a KKT point of the NLP (model = machine, no noise: the QP's gradient is ∇J)
+    full_step = jaxilc.SQPILC(problem, nl2, jacobian=jac, step_size=jaxilc.power_decay(1.0, 0.0))
+
+    def stationarity(u):
+        one = jaxilc.run(full_step, nl2, u, 1)
+        return float(jnp.abs(one.u[1] - one.u[0]).max()) / float(jnp.abs(u).max())
+
     u_star = min((r[1] for r in rows), key=lambda u: float(problem.cost(u, nl2(u))))  # the lowest cost found
     scale = float(jnp.abs(u_star).max())
     print(f"NL2 as model and machine, time-optimal start, no noise; SQP-ILC {args.iterations} iterations\n")
     print("u*: the input of lowest cost any route found\n")
-    print("| route | rms (um) | cost J | limit excess | ‖u − u*‖∞/‖u*‖∞ | last step norm | s | note |")
-    print("|---|---:|---:|---:|---:|---:|---:|---|")
+    print("full QP step: ‖Δu‖∞/‖u‖∞ of the SQP step with η = 1 from the route's input (0 at a KKT point)\n")
+    print("| route | rms (um) | cost J | limit excess | ‖u − u*‖∞/‖u*‖∞ | full QP step | last step norm | s | note |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
     for label, u, res, seconds, note in rows:
         y = nl2(u)
         step = "–" if res is None else f"{float(res.step_norm[-1]):.2e}"
         print(f"| {label} | {float(problem.rms(y)) * 1e6:.3f} | {float(problem.cost(u, y)):.6g} | "
-              f"{float(problem.limit_excess(u)):.1e} | {float(jnp.abs(u - u_star).max()) / scale:.2e} | {step} | "
+              f"{float(problem.limit_excess(u)):.1e} | {float(jnp.abs(u - u_star).max()) / scale:.2e} | "
+              f"{stationarity(u):.1e} | {step} | "
               f"{seconds:.1f} | {note} |")
     for label, _, res, _, _ in rows:
         if res is None:

@@ -71,6 +71,28 @@ def _band_um(band: dict) -> dict:
     return {key: _um(value) for key, value in band.items()}
 
 
+def output_acceleration(runs: dict, machines: dict, dt: float) -> dict:
+    r"""The largest acceleration :math:`\max_t |\partial^2 y(t)| / \Delta t^2` (m/s²) of each
+    machine's answer ``y = machine(u)``, and of ``u`` itself (``"input"``), over every input
+    ``u`` that each study of ``runs`` applied: every c, realization and iterate, the start
+    included. Returns ``{"per_study": {job: {"inputs": count, "input": …, name: …}},
+    "max": {"input": …, name: …}}`` for ``machines = {name: plant}``."""
+    import jax
+    import jax.numpy as jnp
+
+    inputs = {"/".join(job): np.asarray(r.result.u).reshape(-1, *r.result.u.shape[-2:]) for job, r in runs.items()}
+    stacked = np.concatenate(list(inputs.values()))
+    splits = np.cumsum([len(u) for u in inputs.values()])[:-1]
+    peaks = {}
+    for name, plant in {"input": lambda u: u, **machines}.items():
+        peak = jax.jit(lambda us, plant=plant: jax.lax.map(
+            lambda u: jnp.abs(jnp.diff(plant(u), n=2, axis=0)).max(), us, batch_size=256))
+        peaks[name] = np.split(np.asarray(peak(stacked)) / dt**2, splits)
+    return {"per_study": {job: {"inputs": len(u), **{name: float(p[i].max()) for name, p in peaks.items()}}
+                          for i, (job, u) in enumerate(inputs.items())},
+            "max": {name: float(max(a.max() for a in p)) for name, p in peaks.items()}}
+
+
 def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: bool = True) -> dict:
     """Run the study with ``settings``, write the figures and ``results.json`` to ``out``;
     returns the results."""
@@ -172,6 +194,10 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
     hypothesis_verdict = {"hypothesis": stage.HYPOTHESIS,
                           "per_start": {kind: hypothesis(curves) for kind, curves in by_start.items()}}
 
+    say("the machine's output acceleration on every input ...")
+    machines = {settings.truth: truth} if settings.truth == "stage" else {settings.truth: truth, "stage": stage.plant(settings.stage)}
+    accelerations = output_acceleration(runs, machines, problem.dt)
+
     say("prediction-error table ...")
     rejected = {"/".join(job): int(jaxilc.Status.rejected(r.result.status).sum()) for job, r in runs.items()}
     results = {
@@ -179,6 +205,7 @@ def reproduce(out, settings: Settings = FULL, *, force: bool = False, progress: 
         "rejected_steps": {"per_study": rejected, "of_steps_each": {"/".join(job): int(np.asarray(r.result.status).size)
                                                                    for job, r in runs.items()}},
         "initial_rms_um": {kind: float(problem.rms(truth_jit(u))) * 1e6 for kind, u in inits.items()},
+        "output_acceleration_m_s2": accelerations,
         "studies": studies,
         "findings": judged,
         "hypothesis": hypothesis_verdict,
@@ -195,6 +222,9 @@ def print_summary(results: dict) -> None:
     print("\nprediction error sigma (um), trained / held-out families:",
           ", ".join(f"{k.upper()} {v['trained']:.2f} / {v['held_out']:.2f}" for k, v in results["sigma_um"].items()))
     print("initial rms (um):", ", ".join(f"{k} {v:.1f}" for k, v in results["initial_rms_um"].items()))
+    peak = results["output_acceleration_m_s2"]["max"]
+    print("largest output acceleration on every input the studies applied (m/s^2):",
+          ", ".join(f"{'the ' + k if k == 'input' else k.upper()} {v:.2f}" for k, v in peak.items()))
     xi = results["studies"]["error_vs_iteration_init_xi"]
     print(f"\n{'derivatives':12s} {'rms at 0':>10s} {'final median':>13s} {'5-95 %':>19s}")
     for name, band in xi.items():

@@ -1,6 +1,7 @@
 """``jaxilc reproduce``: every file with the documented keys; refusals before any work."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -23,7 +24,14 @@ def test_quick_run_writes_every_figure_and_the_documented_results(quick_run):
         assert data.startswith(PNG) and len(data) > 5000, name
     assert not list(quick_run.glob("*.tmp"))
     results = json.loads((quick_run / "results.json").read_text())
-    assert set(results) >= {"sigma_um", "studies", "findings", "settings", "rejected_steps"}
+    assert set(results) >= {"sigma_um", "studies", "findings", "settings", "rejected_steps", "output_acceleration_m_s2"}
+    accel = results["output_acceleration_m_s2"]
+    assert set(accel["per_study"]) == set(results["rejected_steps"]["per_study"])
+    for job, peaks in accel["per_study"].items():
+        assert set(peaks) == {"inputs", "input", "nl2", "stage"}
+        steps, iterations = results["rejected_steps"]["of_steps_each"][job], results["settings"]["iterations"]
+        assert peaks["inputs"] * iterations == steps * (iterations + 1)  # every iterate, the start included
+    assert accel["max"] == {k: max(p[k] for p in accel["per_study"].values()) for k in ("input", "nl2", "stage")}
     assert set(results["rejected_steps"]["per_study"]) == set(results["settings"]["seconds_per_study"])
     assert not any(results["rejected_steps"]["per_study"].values())  # the study's regime: every QP solves
     assert set(results["sigma_um"]) == {"lm", "nl1", "nl2"}
@@ -52,6 +60,23 @@ def test_quick_run_writes_every_figure_and_the_documented_results(quick_run):
     xi = results["studies"]["error_vs_iteration_init_xi"]
     assert xi["LM"]["median"][0] == pytest.approx(xi["NL1"]["median"][0], rel=1e-9)
     assert xi["LM"]["median"][0] == pytest.approx(results["initial_rms_um"]["constant_velocity"], rel=1e-3)
+
+
+def test_output_acceleration_is_the_second_difference_of_each_answer():
+    rng = np.random.default_rng(0)
+    u = rng.standard_normal((2, 3, 4, 30, 2)) * 1e-6  # (C, R, K+1, N, 2)
+    v = rng.standard_normal((1, 2, 4, 30, 2)) * 1e-6
+    runs = {("a", "LM", "x"): SimpleNamespace(result=SimpleNamespace(u=u)),
+            ("b", "NL1", "y"): SimpleNamespace(result=SimpleNamespace(u=v))}
+    got = reproduce.output_acceleration(runs, {"cube": lambda w: w**3 * 1e12}, 0.01)
+
+    def peak(w):
+        return float(np.abs(np.diff(w, n=2, axis=-2)).max()) / 0.01**2
+
+    assert got["per_study"]["a/LM/x"] == {"inputs": 24, "input": pytest.approx(peak(u), rel=1e-12),
+                                          "cube": pytest.approx(peak(u**3 * 1e12), rel=1e-12)}
+    assert got["per_study"]["b/NL1/y"]["inputs"] == 8
+    assert got["max"]["cube"] == pytest.approx(max(peak(u**3 * 1e12), peak(v**3 * 1e12)), rel=1e-12)
 
 
 def test_existing_results_are_not_overwritten_without_force(quick_run, capsys):

@@ -179,9 +179,9 @@ def test_refinement_is_the_smoothest_input_inside_its_tube():
 
 
 def test_refinement_walks_in_from_a_start_beyond_its_widest_bound():
-    # the 9 x 15 mm letter with sharp corners: the time-optimal start lies 7.4 mm from it on
-    # NL1, beyond the widest bound (1 mm), which the first steps cannot meet; the walk in
-    # (halving from the start's own deviation) gets as close as it can and says how close
+    # the 9 x 15 mm letter with sharp corners: the time-optimal start lies millimetres from it
+    # on NL1, beyond the widest bound (1 mm); the walk in (halving from the start's own
+    # deviation) gets as close as it can, down to that bound, and says how close
     from jaxilc.stage._inputs import refine
 
     letter = {"scale": 1.0, "rounding": 0.0}
@@ -191,4 +191,4 @@ def test_refinement_walks_in_from_a_start_beyond_its_widest_bound():
     assert start > 2e-3
     u, tube = refine(u0, nl1, stage.load_jacobian("nl1"), path, tubes=(1e-3,))
     dev = float(jnp.abs(nl1(u) - path).max())
-    assert 1e-3 < tube < start and dev <= 1.01 * tube
+    assert 1e-3 <= tube < start and dev <= 1.01 * tube

@@ -19,7 +19,7 @@ its largest acceleration :math:`|\partial^2 u|` is a random fraction (in [0.2, 1
   minimum-jerk profile from rest to rest over the trial (then scaled like the others).
 
 :data:`COVERAGE` adds two families shaped like what the study applies, for training data
-that cover it (not in the shipped models' training as yet):
+that cover it (the shipped models are trained on both, beside :data:`TRAINED`):
 
 - ``constant_speed``: a ``letter_like`` polyline traced at constant path speed from the
   first sample to the last, like the study's constant-velocity start: it starts (and
@@ -49,7 +49,7 @@ WORKSPACE_HALF = 0.01  # m, the stage's usable half-width on each axis
 A_MAX = 3.0  #: the identification data's acceleration limit, m/s² (the paper's σ range)
 FAMILIES = ("band_limited", "multisine", "chirp", "point_to_point", "letter_like")  #: the identification families (σ is reported on each)
 HELD_OUT = ("letter_like",)  #: families never used in training or validation
-TRAINED = tuple(f for f in FAMILIES if f not in HELD_OUT)  #: the families the shipped models are trained on
+TRAINED = tuple(f for f in FAMILIES if f not in HELD_OUT)  #: the identification families (held-out ones aside) the models learn from
 COVERAGE = ("constant_speed", "iterate_like")  #: families shaped like the study's inputs (abrupt starts, the iterates' spectrum)
 
 

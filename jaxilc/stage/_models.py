@@ -60,7 +60,7 @@ class TrainingSettings(NamedTuple):
     learning_rate: float = 3e-3  #: start of a cosine decay over the epochs
     batch_size: int = 8
     patience: int = 30
-    families: tuple = _data.TRAINED  #: the identification families of the training and validation sets
+    families: tuple = (*_data.TRAINED, *_data.COVERAGE)  #: the families of the training and validation sets
 
 
 DEFAULT_TRAINING = TrainingSettings()  #: the settings the shipped weights were trained with
