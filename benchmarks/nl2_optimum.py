@@ -39,8 +39,12 @@ from jaxilc import stage
 from jaxilc._qp import limit_rows
 
 
-def nlp_optimum(problem, model, jacobian, u0, tol, hessian, max_iter):
-    """IPOPT on min J(u, model(u)) s.t. limits and workspace: (u*, seconds, iterations, status, message)."""
+def nlp_optimum(problem, model, jacobian, u0, tol, hessian, max_iter, near=False):
+    """IPOPT on min J(u, model(u)) s.t. limits and workspace: (u*, seconds, iterations, status,
+    message). Scaled for IPOPT: the input by 1/‖u0‖∞, each limit row by its largest entry
+    (the jerk rows carry 1/dt³), the workspace rows by the workspace's size. ``near``: u0 is
+    taken as close to the answer (a small initial barrier, slacks barely pushed off their
+    bounds) instead of IPOPT's default start."""
     shape, n = u0.shape, u0.size
     G, lo, hi = (np.asarray(a) for a in limit_rows(problem, jnp.zeros(shape)))  # lo <= G vec(u) <= hi
     ws_lo, ws_hi = (np.broadcast_to(np.asarray(b, float), problem.target.shape).ravel() for b in problem.workspace)
@@ -114,6 +118,14 @@ def nlp_optimum(problem, model, jacobian, u0, tol, hessian, max_iter):
     iterations = []
     nlp = cyipopt.Problem(n=n, m=m_lin + ws_lo.size, problem_obj=NLP(), lb=np.full(n, -1e20), ub=np.full(n, 1e20),
                           cl=np.concatenate([lo, ws_lo]), cu=np.concatenate([hi, ws_hi]))
+    ws_size = np.where(np.isfinite(ws_hi - ws_lo), ws_hi - ws_lo, 1.0)
+    nlp.set_problem_scaling(obj_scaling=1.0, x_scaling=np.full(n, 1.0 / np.abs(x0).max()),
+                            g_scaling=np.concatenate([1.0 / np.abs(G).max(1), 1.0 / ws_size]))
+    nlp.add_option("nlp_scaling_method", "user-scaling")
+    if near:
+        for option, value in (("mu_init", 1e-8), ("bound_push", 1e-10), ("bound_frac", 1e-10),
+                              ("slack_bound_push", 1e-10), ("slack_bound_frac", 1e-10)):
+            nlp.add_option(option, value)
     nlp.add_option("tol", tol)
     nlp.add_option("max_iter", max_iter)
     nlp.add_option("print_level", 0)
@@ -123,6 +135,27 @@ def nlp_optimum(problem, model, jacobian, u0, tol, hessian, max_iter):
     x, info = nlp.solve(x0)
     seconds = time.perf_counter() - t0
     return unflat(jnp.asarray(x)), seconds, iterations[-1], info["status"], info["status_msg"]
+
+
+def along_the_step(model, jacobian, u, du, points=2001):
+    """Where the QP's linear model of ``model`` holds along the step ``u -> u + du``:
+    ``(kinks, t_exact, error)``. With :math:`e(t) = \\|m(u + t\\,du) - m(u) - t F du\\| /
+    \\|t F du\\|` on a grid of ``points`` values of ``t`` in (0, 1]: ``t_exact``, the last
+    ``t`` before :math:`e` exceeds 1e-6 (1 if never), and ``error`` = :math:`e(1)`. For a
+    smooth model :math:`e(1) = O(\\|du\\|)`, so it vanishes as the steps shrink; for a
+    piecewise-linear one (a LeakyReLU network) :math:`e = 0` up to the first kink and stays
+    of order one past it, however short the step. ``kinks``: the grid intervals where the
+    second difference of :math:`t \\mapsto m(u + t\\,du)` exceeds 1e4 round-offs (a lower
+    bound on the kinks the step crosses)."""
+    t = jnp.linspace(0.0, 1.0, points)
+    ys = jax.lax.map(lambda s: model(u + s * du).ravel(), t, batch_size=64)
+    lin = jacobian(u) @ du.ravel()
+    e = jnp.linalg.norm(ys[1:] - ys[0] - t[1:, None] * lin, axis=1) / (t[1:] * jnp.linalg.norm(lin))
+    over = np.flatnonzero(np.asarray(e) > 1e-6)
+    t_exact = 1.0 if over.size == 0 else float(t[over[0]])
+    d2 = jnp.abs(ys[2:] - 2 * ys[1:-1] + ys[:-2]).max(1)
+    kinks = int(jnp.sum(d2 > 1e4 * jnp.finfo(ys.dtype).eps * jnp.abs(ys).max()))
+    return kinks, t_exact, float(e[-1])
 
 
 def main():
@@ -143,8 +176,9 @@ def main():
         seconds = time.perf_counter() - t0
         rejected = int(jaxilc.Status.rejected(res.status).sum())
         rows.append((label, res.u[-1], res, seconds, f"{rejected} of {args.iterations} steps rejected"))
-    for label, start in (("time-optimal start", u0), ("SQP-ILC's last input (c = 0.5)", rows[-1][1])):
-        u_nlp, t_nlp, its, status, message = nlp_optimum(problem, nl2, jac, start, args.tol, args.hessian, args.max_iter)
+    for label, start, near in (("time-optimal start", u0, False), ("SQP-ILC's last input (c = 0.5)", rows[-1][1], True)):
+        u_nlp, t_nlp, its, status, message = nlp_optimum(problem, nl2, jac, start, args.tol, args.hessian,
+                                                         args.max_iter, near)
         rows.insert(len(rows) - 2, (f"NLP (IPOPT, {args.hessian} Hessian) from the {label}", u_nlp, None, t_nlp,
                                     f"{its} IPOPT iterations, status {status}: {message.decode()}"))
     # stationarity of each answer: the full SQP step (η = 1) that the QP takes from it, zero
@@ -153,22 +187,26 @@ def main():
 
     def stationarity(u):
         one = jaxilc.run(full_step, nl2, u, 1)
-        return float(jnp.abs(one.u[1] - one.u[0]).max()) / float(jnp.abs(u).max())
+        du = one.u[1] - one.u[0]
+        return float(jnp.abs(du).max()) / float(jnp.abs(u).max()), along_the_step(nl2, jac, u, du)
 
     u_star = min((r[1] for r in rows), key=lambda u: float(problem.cost(u, nl2(u))))  # the lowest cost found
     scale = float(jnp.abs(u_star).max())
     print(f"NL2 as model and machine, time-optimal start, no noise; SQP-ILC {args.iterations} iterations\n")
     print("u*: the input of lowest cost any route found\n")
-    print("full QP step: ‖Δu‖∞/‖u‖∞ of the SQP step with η = 1 from the route's input (0 at a KKT point)\n")
-    print("| route | rms (um) | cost J | limit excess | ‖u − u*‖∞/‖u*‖∞ | full QP step | last step norm | s | note |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---|")
+    print("full QP step: ‖Δu‖∞/‖u‖∞ of the SQP step with η = 1 from the route's input (0 at a KKT point);"
+          " along it, the kinks of NL2 it crosses, the fraction t of it over which NL2's linearisation is exact"
+          " (to 1e-6) and the linearisation's relative error at its end\n")
+    print("| route | rms (um) | cost J | limit excess | ‖u − u*‖∞/‖u*‖∞ | full QP step | kinks | exact to t | "
+          "error at t = 1 | last step norm | s | note |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
     for label, u, res, seconds, note in rows:
         y = nl2(u)
         step = "–" if res is None else f"{float(res.step_norm[-1]):.2e}"
+        size, (kinks, t_exact, error) = stationarity(u)
         print(f"| {label} | {float(problem.rms(y)) * 1e6:.3f} | {float(problem.cost(u, y)):.6g} | "
               f"{float(problem.limit_excess(u)):.1e} | {float(jnp.abs(u - u_star).max()) / scale:.2e} | "
-              f"{stationarity(u):.1e} | {step} | "
-              f"{seconds:.1f} | {note} |")
+              f"{size:.1e} | {kinks} | {t_exact:.3g} | {error:.2e} | {step} | {seconds:.1f} | {note} |")
     for label, _, res, _, _ in rows:
         if res is None:
             continue
