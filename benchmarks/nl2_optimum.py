@@ -10,18 +10,21 @@ SQP-ILC's last input, to see whether it finds a lower cost near it):
 - **the NLP**: :math:`\\min_u J(u, \\mathrm{NL2}(u))` under the v/a/j limits (linear rows) and
   the workspace (:math:`\\mathrm{NL2}(u) \\in \\mathcal W`, nonlinear), solved by IPOPT
   (cyipopt) with exact first derivatives from JAX and, as the Lagrangian's
-  Hessian: by default the Gauss–Newton one, :math:`R + F^\top Q F` with ``F`` NL2's
+  Hessian: by default the Gauss–Newton one, :math:`R + F^\\top Q F` with ``F`` NL2's
   Jacobian (the model's curvature left out), or ``--hessian lbfgs`` (IPOPT's
   limited-memory quasi-Newton) or ``exact`` (the Lagrangian's by ``jax.hessian``, about a
-  minute an evaluation on 2 cores); IPOPT's default tolerance 1e-8;
+  minute an evaluation on 2 cores); IPOPT's default tolerance 1e-8, the problem scaled for
+  it (the input by its size, each limit row by its largest entry: the jerk rows carry
+  1/dt³);
 - **SQP-ILC**: ``jaxilc.run`` of ``SQPILC(problem, NL2, jacobian=load_jacobian("nl2"))`` on
   NL2 itself, no noise, full steps (η = 1) and diminishing ones (η0 = 1, c = 0.5), ``K``
   iterations.
 
 Printed for each: the rms of NL2's output against the target, the cost J, the largest
 limit excess, ``‖u − u*‖∞ / ‖u*‖∞`` against ``u*``, the input of lowest cost that any route
-found, the last step's norm and the
-wall time (compilation included, and the NLP's JAX functions compiled before its clock).
+found, the full QP step from the route's input (zero at a KKT point) and how far along it
+NL2's linearisation holds (NL2 is a LeakyReLU network: piecewise linear), the last step's
+norm and the wall time (compilation included, and the NLP's JAX functions compiled before its clock).
 """
 
 from __future__ import annotations
