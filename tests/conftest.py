@@ -1,10 +1,7 @@
 """Shared fixtures: strict JAX settings, a small linear plant and a small nonlinear one."""
 
-import atexit
 import gc
 import os
-import shutil
-import tempfile
 
 # The suite compiles hundreds of small programs and runs each a few times, so compiling is
 # most of its time. XLA's backend optimisation (LLVM) costs more than it saves here (about a
@@ -28,15 +25,6 @@ from jaxilc.demo import servo_plant
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
-
-# Test files rebuild the same fixtures' programs after each file drops its compiled ones (see
-# below): each worker keeps what it compiled in a folder of its own (never shared: a worker
-# once aborted inside JAX's cache write while another wrote to the same folder)
-_cache = tempfile.mkdtemp(prefix=f"jaxilc-xla-{os.environ.get('PYTEST_XDIST_WORKER', 'main')}-")
-atexit.register(shutil.rmtree, _cache, ignore_errors=True)
-jax.config.update("jax_compilation_cache_dir", _cache)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
 DT = 0.01
 N = 24
