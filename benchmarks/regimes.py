@@ -5,9 +5,10 @@ Run: ``pip install -e ".[bench]" && python benchmarks/regimes.py [--quick] [--wr
 
 Everything is measured in this run, on whatever device JAX has (``JAX_PLATFORMS=cuda`` on a
 GPU machine: jaxilc's default path has no host callback). Each timing: warm-up first,
-compiled, median of ``--repeats``. With ``--write`` the tables replace the part of the page
-between its ``<!-- regimes:begin -->`` and ``<!-- regimes:end -->`` markers, stamped with
-the command, the machine and the date.
+compiled, median of ``--repeats``. With ``--write`` each part's tables replace the part of the page
+between its ``<!-- regimes:PART:begin -->`` and ``<!-- regimes:PART:end -->`` markers
+(``PART``: letter, batches, long; a part left out with ``--skip`` keeps what the page has),
+stamped with the command, the machine and the date.
 
 1. The letter (``stage.problem()``, N = 314, NL2 as the machine, LM's kept constant
    Jacobian and NL1's changing one), η0 = 1 and 0.3 (c = 0.5, 5 µm noise), both starts: the
@@ -264,31 +265,34 @@ def main():
              f"{datetime.date.today().isoformat()}, jaxilc {jaxilc.__version__}, jax {jax.__version__}, "
              f"{device.platform} ({device.device_kind}), {os.cpu_count()} cores ({cpu}), median of {args.repeats}")
     print(stamp, flush=True)
-    lines, verdicts = [f"Measured by {stamp}.", ""], []
-    if "letter" not in args.skip:
-        letter(args, lines, verdicts)
-    if "batches" not in args.skip:
-        batches(args, lines)
-    if "long" not in args.skip:
-        long_trials(args, lines)
+    parts, verdicts = {}, []
+    for name, fn in (("letter", lambda lines: letter(args, lines, verdicts)),
+                     ("batches", lambda lines: batches(args, lines)), ("long", lambda lines: long_trials(args, lines))):
+        if name not in args.skip:
+            parts[name] = lines = [f"Measured by {stamp}."]
+            fn(lines)
+            if lines[1]:
+                lines.insert(1, "")
     if verdicts:
-        lines += ["", ("| target (the issue's, set on its own machine) | measured here | jaxilc / DAQP kept | "
-                       "no rejected step |"), "|---|---:|---:|---|"]
+        parts["letter"] += ["", ("| target (the issue's, set on its own machine) | measured here | met | "
+                                 "jaxilc / DAQP kept | no rejected step |"), "|---|---:|---|---:|---|"]
         for label, t, target, rejected, t_daqp in verdicts:
-            lines.append(f"| {label}: ≤ {1e3 * target:g} ms | {1e3 * t:.1f} ms | {t / t_daqp:.2f} | "
-                         f"{'yes' if rejected == 0 else 'no'} |")
-    text = "\n".join(lines)
+            parts["letter"].append(f"| {label}: ≤ {1e3 * target:g} ms | {1e3 * t:.1f} ms | "
+                                   f"{'yes' if t <= target else '**no**'} | {t / t_daqp:.2f} | "
+                                   f"{'yes' if rejected == 0 else 'no'} |")
     if args.write:
         with open(args.write) as f:
             page = f.read()
-        new = re.sub(r"(<!-- regimes:begin -->\n).*?(\n<!-- regimes:end -->)",
-                     lambda m: m.group(1) + text + m.group(2), page, flags=re.DOTALL)
-        if new == page and "<!-- regimes:begin -->" not in page:
-            raise SystemExit(f"{args.write} has no <!-- regimes:begin --> / <!-- regimes:end --> markers")
+        for name, lines in parts.items():
+            begin, end = f"<!-- regimes:{name}:begin -->", f"<!-- regimes:{name}:end -->"
+            if begin not in page or end not in page:
+                raise SystemExit(f"{args.write} has no {begin} / {end} markers")
+            text = "\n".join(lines)
+            page = re.sub(f"({re.escape(begin)}\n).*?(\n{re.escape(end)})",
+                          lambda m, text=text: m.group(1) + text + m.group(2), page, flags=re.DOTALL)
         with open(args.write, "w") as f:
-            f.write(new)
-        print(f"wrote the tables into {args.write}")
-
+            f.write(page)
+        print(f"wrote the tables of {', '.join(parts)} into {args.write}")
 
 if __name__ == "__main__":
     main()
