@@ -294,5 +294,6 @@ def main():
             f.write(page)
         print(f"wrote the tables of {', '.join(parts)} into {args.write}")
 
+
 if __name__ == "__main__":
     main()
